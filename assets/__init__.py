@@ -1,0 +1,1 @@
+"""Scene and robot descriptions, and the generator scripts that write them."""

@@ -1,0 +1,9 @@
+"""Shared test set-up: everything runs on Warp's CPU device, quietly and deterministically."""
+
+import os
+
+os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")  # tests are CPU tests, also on a machine with a GPU
+
+import warp as wp
+
+wp.config.quiet = True
