@@ -6,4 +6,4 @@ os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")  # tests are CPU tests, also o
 
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no per-module compile chatter

@@ -1,0 +1,215 @@
+"""MountainCar: gymnasium's MountainCarContinuous-v0, reproduced as a Warp kernel, with VLM-RM's changes (no
+termination at the goal: the car is held there until the time limit) and the ground truth (x + 0.3) - 0.1 a^2.
+
+The dynamics are gymnasium's, constant for constant: force = clip(a, -1, 1); v += force * 0.0015 -
+0.0025 cos(3x); v clipped to +-0.07; x += v, clipped to [-1.2, 0.6]; at the left wall a car moving left stops.
+They run in float32 on the device (:mod:`saft_warp.kernels.mountaincar`). Nothing is simulated by Newton: a
+tiny Newton model (one body per world: the car's body and wheels as shapes) only carries the car's pose, which
+the task kernel writes each step, to the renderer; the hill and the goal flag are static props.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import newton
+import numpy as np
+import torch
+import warp as wp
+
+from saft_warp.envs.base import Mode, WarpVecEnv, check_config, setting
+from saft_warp.kernels import mountaincar as kernels
+from saft_warp.render import Camera, Prop
+from saft_warp.scenes import Scene, register_scene
+
+# The car moves in the plane y = 0; the flag and the hill lie behind it at y = hill_depth / 2 and hill_depth.
+CAR_PLANE_Y = 0.0
+
+
+@dataclass
+class MountainCarConfig:
+    """Everything about the MountainCar task in one place."""
+
+    # --- dynamics (gymnasium continuous_mountain_car.py) ---
+    power: float = setting(0.0015, "velocity change per unit force per step")
+    gravity: float = setting(0.0025, "the hill's pull: velocity change -gravity cos(3x) per step")
+    max_speed: float = setting(0.07, "velocity is clipped to +-this")
+    min_position: float = setting(-1.2, "left wall; a car moving left stops there")
+    max_position: float = setting(0.6, "right end of the track")
+    goal_position: float = setting(0.45, "goal: x >= this (with v >= goal_velocity); the car is then held")
+    goal_velocity: float = setting(0.0, "goal velocity threshold (gymnasium's default)")
+    reset_low: float = setting(-0.6, "reset position uniform in [reset_low, reset_high], at rest")
+    reset_high: float = setting(-0.4, "see reset_low")
+    episode_length: int = setting(999, "steps per episode (gymnasium's time limit), ended by time only")
+
+    # --- ground truth (x + reward_offset) - action_cost a^2, with the raw action as gymnasium's penalty ---
+    reward_offset: float = setting(0.3, "added to the position in the ground truth")
+    action_cost: float = setting(0.1, "weight of the squared action in the ground truth")
+
+    # --- scene: gymnasium's drawing (600 px for 1.8 units), filled in; colours linear RGB in [0, 1] ---
+    hill_amplitude: float = setting(0.45, "drawn hill height amplitude sin(3x) * this + hill_offset")
+    hill_offset: float = setting(0.55, "drawn hill height offset")
+    hill_base: float = setting(-0.8, "bottom of the filled hill, below the frame [m]")
+    hill_extent: tuple[float, float] = setting((-1.45, 0.85), "x range of the drawn hill (wider than the frame)")
+    hill_segments: int = setting(100, "straight pieces of the drawn hill (gymnasium draws 100 points)")
+    hill_depth: float = setting(0.1, "the hill's plane lies this far behind the car [m]")
+    car_size: tuple[float, float, float] = setting(
+        (0.18, 0.08, 0.08), "car body (length, depth, height): 1.5x gymnasium's, to show at 64 px")
+    car_clearance: float = setting(0.04, "car body bottom above the curve, along the car's up axis")
+    wheel_radius: float = setting(0.035, "wheel radius (drawn as spheres at +-length/4, centres at clearance)")
+    flag_height: float = setting(0.2, "flag pole height above the curve at the goal (1.33x gymnasium's)")
+    flag_size: tuple[float, float] = setting((0.12, 0.06), "flag triangle (length, height), 1.6x gymnasium's")
+    flag_pole_width: float = setting(0.015, "flag pole thickness")
+    camera_eye: tuple[float, float, float] = setting((-0.3, -2.5, 0.6), "side camera position")
+    camera_target: tuple[float, float, float] = setting((-0.3, 0.0, 0.6), "point the camera looks at")
+    camera_fov: float = setting(0.8, "camera field of view [rad]: x in about [-1.36, 0.76] in frame")
+    background: tuple[float, float, float] = setting((0.80, 0.90, 1.00), "sky")
+    hill_color: tuple[float, float, float] = setting((0.42, 0.55, 0.30), "mountain")
+    car_color: tuple[float, float, float] = setting((0.05, 0.05, 0.05), "car body (gymnasium's black)")
+    wheel_color: tuple[float, float, float] = setting((0.5, 0.5, 0.5), "wheels (gymnasium's grey)")
+    flag_color: tuple[float, float, float] = setting((0.8, 0.8, 0.0), "goal flag (gymnasium's yellow)")
+    flag_pole_color: tuple[float, float, float] = setting((0.1, 0.1, 0.1), "flag pole")
+    light_direction: tuple[float, float, float] = setting((0.0, 0.85, -0.5), "light direction")
+    ambient: float = setting(0.45, "ambient light fraction")
+
+    # --- the method (paper tables S3/S4) ---
+    goal_prompt: str = setting("a car at the peak of the mountain, next to the yellow flag", "VLM goal prompt")
+    baseline_prompt: str = setting("a car in the mountain", "VLM baseline prompt")
+    positives: tuple[str, ...] = setting((), "CAL positive augmentations: none (the paper uses RLR here)")
+    negatives: tuple[str, ...] = setting((), "CAL negative augmentations: none")
+    aux_loss: str = setting("rlr", "SAFT auxiliary loss")
+    rlr_window: int = setting(500, "RLR window of consecutive states")
+    rollout_steps: int = setting(1000, "PPO rollout steps per world")
+    num_envs: int = setting(9, "worlds in the paper's runs")
+    pretrain_updates: int = setting(100, "adapter updates pretraining to the operating point")
+    reward_range: tuple[float, float] = setting(
+        (-1.0, 0.9), "(R_min, R_max) of the ground truth for pretraining: x + 0.3 in [-0.9, 0.9], minus up to "
+                     "0.1 for |a| <= 1")
+
+    # --- running ---
+    validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
+    render_depth_and_ids: bool = setting(False, "renders also write .depth and .shape_ids (else they stay inf "
+                                                "and -1; the VLM needs only .pixels)")
+    graph_capture: bool | None = setting(None, "replay the step and renders as graphs (None: on CUDA only)")
+    log_metrics: bool = setting(True, "put per-step means (gt reward, fraction at the goal) in extras['log']")
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        if not self.min_position < self.goal_position <= self.max_position:
+            raise ValueError("need min_position < goal_position <= max_position")
+        if not self.min_position <= self.reset_low <= self.reset_high <= self.max_position:
+            raise ValueError("need min_position <= reset_low <= reset_high <= max_position")
+        if self.hill_segments < 1:
+            raise ValueError(f"hill_segments must be >= 1, got {self.hill_segments}")
+
+
+class MountainCarEnv(WarpVecEnv):
+    """MountainCar worlds; observation and state (position, velocity); one action, the force."""
+
+    num_obs = 2
+    num_actions = 1
+    state_dim = 2
+
+    def _build(self) -> None:
+        cfg, n = self.cfg, self.num_envs
+        visual = newton.ModelBuilder.ShapeConfig(density=0.0, has_shape_collision=False,
+                                                 has_particle_collision=False)
+        world = newton.ModelBuilder()
+        # The body frame sits on the curve with +x along the slope and +z along its normal.
+        car = world.add_body(mass=1.0, inertia=wp.mat33(np.eye(3) * 1.0e-3), lock_inertia=True, label="car")
+        length, depth, height = cfg.car_size
+        world.add_shape_box(car, xform=wp.transform((0.0, 0.0, cfg.car_clearance + height / 2), wp.quat_identity()),
+                            hx=length / 2, hy=depth / 2, hz=height / 2, cfg=visual, color=cfg.car_color,
+                            label="car_body")
+        for side in (-1.0, 1.0):
+            world.add_shape_sphere(car, xform=wp.transform((side * length / 4, -depth / 2, cfg.car_clearance),
+                                                           wp.quat_identity()),
+                                   radius=cfg.wheel_radius, cfg=visual, color=cfg.wheel_color, label="wheel")
+        scene = newton.ModelBuilder()
+        scene.replicate(world, n)
+        self.model = scene.finalize(device=self.wp_device)
+        if self.model.body_count != n:
+            raise RuntimeError("the task kernel expects world w's car at body w")
+        self.state = self.model.state()
+        self._sim_state = wp.zeros((n, 2), dtype=wp.float32)  # (x, v) per world
+        self._sim_state_t = wp.to_torch(self._sim_state)
+        self._at_goal = wp.zeros(n, dtype=wp.int32)
+        self._at_goal_t = wp.to_torch(self._at_goal)
+
+    def _launch(self, mode: Mode, obs: wp.array) -> None:
+        cfg = self.cfg
+        wp.launch(
+            kernels.mountaincar_step, dim=self.num_envs,
+            inputs=[self._actions, self._sim_state, self._at_goal, self._episode_length, self._rng_state,
+                    self.max_episode_length, int(mode), self.seed, cfg.power, cfg.gravity, cfg.max_speed,
+                    cfg.min_position, cfg.max_position, cfg.goal_position, cfg.goal_velocity, cfg.reset_low,
+                    cfg.reset_high, cfg.action_cost, cfg.reward_offset, cfg.hill_amplitude, cfg.hill_offset,
+                    CAR_PLANE_Y],
+            outputs=[obs, self._reward, self._done, self._time_out, self.state.body_q],
+        )
+
+    def _write_state(self, state: torch.Tensor) -> None:
+        self._sim_state_t.copy_(state)
+
+    def state_vector(self) -> torch.Tensor:
+        """(position, velocity) of every world, (num_envs, 2): a live view of the simulation state."""
+        return self._sim_state_t
+
+    def at_goal(self) -> torch.Tensor:
+        """1 where the car has reached the goal in the current episode (and is held there), (num_envs,)."""
+        return self._at_goal_t
+
+    def _log_metrics(self) -> dict[str, torch.Tensor]:
+        return {"Task/gt_reward": self._reward_t.mean(), "Task/at_goal_fraction": self._at_goal_t.float().mean()}
+
+    def _cameras(self) -> dict:
+        cfg = self.cfg
+        return {"side": Camera.look_at(cfg.camera_eye, cfg.camera_target, up=(0.0, 0.0, 1.0), fov=cfg.camera_fov)}
+
+    def _props(self) -> list:
+        return [Prop(vertices=v, indices=i, color=c, double_sided=True) for v, i, c in scenery(self.cfg)]
+
+
+def scenery(cfg: MountainCarConfig) -> list[tuple[np.ndarray, np.ndarray, tuple[float, float, float]]]:
+    """The static props as (vertices (M, 3), triangle indices (T, 3), colour): the filled hill, the flag pole
+    and the flag, all in front of nothing but the sky (drawn double-sided, so winding does not matter)."""
+
+    def height(x: np.ndarray | float) -> np.ndarray:
+        return cfg.hill_amplitude * np.sin(3.0 * np.asarray(x)) + cfg.hill_offset
+
+    y = cfg.hill_depth
+    xs = np.linspace(cfg.hill_extent[0], cfg.hill_extent[1], cfg.hill_segments + 1)
+    bottom = np.stack([xs, np.full_like(xs, y), np.full_like(xs, cfg.hill_base)], axis=1)
+    top = np.stack([xs, np.full_like(xs, y), height(xs)], axis=1)
+    hill_vertices = np.concatenate([bottom, top])  # bottom i at i, top i at m + i
+    m = len(xs)
+    i = np.arange(m - 1)
+    hill_triangles = np.concatenate([np.stack([i, i + 1, m + i], 1), np.stack([m + i, i + 1, m + i + 1], 1)])
+
+    goal_x, goal_z = cfg.goal_position, float(height(cfg.goal_position))
+    top_z = goal_z + cfg.flag_height
+    half = cfg.flag_pole_width / 2
+    pole_vertices = np.array([[goal_x + dx, y / 2 + dy, z] for z in (goal_z, top_z) for dx in (-half, half)
+                              for dy in (-half, half)])
+    flag_length, flag_height = cfg.flag_size
+    flag_vertices = np.array([[goal_x, y / 2, top_z], [goal_x, y / 2, top_z - flag_height],
+                              [goal_x + flag_length, y / 2, top_z - flag_height / 2]])
+    return [
+        (hill_vertices.astype(np.float32), hill_triangles.astype(np.int32), cfg.hill_color),
+        (pole_vertices.astype(np.float32), _box_triangles(), cfg.flag_pole_color),
+        (flag_vertices.astype(np.float32), np.array([[0, 1, 2]], dtype=np.int32), cfg.flag_color),
+    ]
+
+
+def _box_triangles() -> np.ndarray:
+    """Triangles of a box whose 8 corners are indexed 4 * z + 2 * x + y (z, x, y in {0, 1})."""
+    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    return np.array([t for a, b, c, d in faces for t in ((a, b, c), (a, c, d))], dtype=np.int32)
+
+
+@register_scene("mountaincar")
+def mountaincar_scene(num_envs: int, device=None, seed: int = 0) -> Scene:
+    """The task's worlds in their reset states, from its side camera (for the renderer's command line)."""
+    env = MountainCarEnv(MountainCarConfig(), num_envs, wp.get_device(device), seed)
+    return Scene(env.model, env.state, [env._cameras()["side"]], env._props(),
+                 "MountainCar task worlds at reset: hill, car, goal flag")
