@@ -1,0 +1,104 @@
+"""Franka Reach env-steps/s: physics alone, and physics plus the top-down render, each step one CUDA graph replay.
+
+GPU:  python bench/reach.py                       (1024 and 4096 worlds, 224x224, writes bench/results/reach.json)
+CPU:  python bench/reach.py --device cpu --quick  (tiny, to check the script; writes nothing)
+
+An env step is 2 physics steps of 1/60 s, each 8 Featherstone substeps, plus the task kernels (and, with
+rendering, the camera/marker placement and one 224x224 frame per world). Actions are fixed random values, with
+the NaN check off as in training. The JSON fragment sits beside CartPole's figures in bench/results/envs.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+
+import newton
+import torch
+import warp as wp
+
+from saft_warp.envs.reach import ReachConfig, ReachEnv
+
+
+def timed_steps(env: ReachEnv, actions: torch.Tensor, steps: int, warmup: int) -> float:
+    """Seconds per env step, after warm-up (the first step runs eagerly, the next ones capture the graphs)."""
+    for _ in range(warmup):
+        env.step(actions)
+    wp.synchronize_device(env.wp_device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        env.step(actions)
+    wp.synchronize_device(env.wp_device)
+    return (time.perf_counter() - start) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda:0" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096], help="world counts to measure")
+    parser.add_argument("--size", type=int, default=224, help="rendered image height and width")
+    parser.add_argument("--physics-steps", type=int, default=300, help="timed env steps, physics only")
+    parser.add_argument("--render-steps", type=int, default=40, help="timed env steps, physics plus rendering")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, to check the script on the CPU")
+    parser.add_argument("--out", default=None, help="JSON path; default bench/results/reach.json, none with --quick")
+    args = parser.parse_args()
+    if args.quick:
+        args.num_envs, args.size, args.physics_steps, args.render_steps = [4], 32, 3, 2
+    wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
+    device = wp.get_device(args.device)
+    cfg = ReachConfig(validate_actions=False, log_metrics=False)
+
+    results = []
+    for n in args.num_envs:
+        env = ReachEnv(cfg, n, str(device), 0, (args.size, args.size))
+        generator = torch.Generator(device="cpu").manual_seed(0)
+        actions = (torch.rand(n, env.num_actions, generator=generator) * 2 - 1).to(env.device)
+        physics_s = timed_steps(env, actions, args.physics_steps, warmup=3)
+        env.render_in_step("top")
+        render_s = timed_steps(env, actions, args.render_steps, warmup=3)
+        row = {
+            "num_envs": n,
+            "physics_env_steps_per_s": n / physics_s,
+            "physics_ms_per_step": physics_s * 1e3,
+            "physics_render_env_steps_per_s": n / render_s,
+            "physics_render_ms_per_step": render_s * 1e3,
+        }
+        results.append(row)
+        print(f"{n:>6} worlds: physics {row['physics_env_steps_per_s']:>14,.0f} env-steps/s "
+              f"({row['physics_ms_per_step']:.3f} ms)   + {args.size}x{args.size} render "
+              f"{row['physics_render_env_steps_per_s']:>12,.0f} env-steps/s "
+              f"({row['physics_render_ms_per_step']:.3f} ms)")
+        del env
+        if device.is_cuda:
+            torch.cuda.empty_cache()
+
+    report = {
+        "task": "reach",
+        "device": device.name if device.is_cuda else platform.processor() or "cpu",
+        "graph_capture": bool(device.is_cuda),
+        "image_size": [args.size, args.size],
+        "solver": "SolverFeatherstone",
+        "physics_dt": cfg.physics_dt,
+        "decimation": cfg.decimation,
+        "substeps": cfg.substeps,
+        "physics_steps": args.physics_steps,
+        "render_steps": args.render_steps,
+        "quick": args.quick,
+        "warp": wp.config.version,
+        "newton": newton.__version__,
+        "torch": torch.__version__,
+        "results": results,
+    }
+    if args.out is None and args.quick:
+        return  # a check of the script, not a result to keep
+    path = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "reach.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
