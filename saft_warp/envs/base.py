@@ -225,6 +225,42 @@ class WarpVecEnv(VecEnv):
     # ------------------------------------------------------------------------------------------------------------
     # Beyond the VecEnv interface
     # ------------------------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """A snapshot of every world (simulation state, task buffers, random streams, episode counters) for
+        checkpoints: ``load_state_dict`` on an env built with the same config continues exactly from here."""
+        wp.synchronize_device(self.wp_device)
+        arrays = {name: array.numpy().copy() for name, array in self._state_arrays().items()}
+        return {"arrays": arrays, "current": self._current, "seed": self.seed}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` in place (the buffers keep their addresses, so captured graphs stay valid)."""
+        mine = self._state_arrays()
+        saved = state["arrays"]
+        if set(saved) != set(mine):
+            raise ValueError(f"env state does not match this environment: differing buffers "
+                             f"{sorted(set(saved) ^ set(mine))}")
+        for name, array in mine.items():
+            if tuple(saved[name].shape) != tuple(array.numpy().shape):
+                raise ValueError(f"env state buffer {name}: shape {saved[name].shape}, expected {array.shape}")
+            array.assign(saved[name])
+        self._current = int(state["current"])
+        self.seed = int(state["seed"])
+        wp.synchronize_device(self.wp_device)
+
+    def _state_arrays(self) -> dict[str, wp.array]:
+        """Every Warp buffer the env owns (its own and its Newton states' and controls'), by attribute name."""
+        import newton
+
+        found: dict[str, wp.array] = {}
+        for name, value in vars(self).items():
+            if isinstance(value, wp.array):
+                found[name] = value
+            elif isinstance(value, tuple) and value and all(isinstance(v, wp.array) for v in value):
+                found.update({f"{name}.{i}": v for i, v in enumerate(value)})
+            elif isinstance(value, (newton.State, newton.Control)):
+                found.update({f"{name}.{k}": v for k, v in vars(value).items() if isinstance(v, wp.array)})
+        return found
+
     def reset(self, seed: int | None = None) -> TensorDict:
         """Reset every world; with ``seed``, first restart every world's random stream from it."""
         if seed is not None:
