@@ -65,8 +65,9 @@ class CartPoleConfig:
     cart_draw_size: tuple[float, float, float] = setting(
         (0.4, 0.2, 0.25), "drawn cart box [m], larger than the physical one so it shows when the whole rail is "
                           "in frame; the pole is drawn in front of it")
-    pole_draw_width: float = setting(0.08, "drawn pole width in the swing plane [m] (drawn length: pole_size)")
-    rail_thickness: float = setting(0.05, "drawn rail height and depth [m]")
+    pole_draw_width: float = setting(0.14, "drawn pole width in the swing plane [m] (drawn length: pole_size); "
+                                            "over a pixel wide even at 64 px with the whole rail in frame")
+    rail_thickness: float = setting(0.07, "drawn rail height and depth [m]")
     light_direction: tuple[float, float, float] = setting(
         (0.0, 0.85, -0.5), "light direction; no x part, so the scene is mirror-symmetric about x = 0")
     ambient: float = setting(0.35, "ambient light fraction")
