@@ -19,6 +19,8 @@ Command line: ``python -m saft_warp.render --scene demo --num-envs 16 --width 22
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -854,12 +856,25 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     import imageio.v3 as iio
 
+    from saft_warp import envs
+
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
-    scene = scenes.build_scene(args.scene, args.num_envs, device=device)
-    renderer = Renderer(scene.model, args.width, args.height, cameras=scene.cameras, props=scene.props)
-    res = renderer.render(scene.state)
-    iio.imwrite(args.out, image_grid(res.rgb))
-    print(f"wrote {args.out}: {renderer.num_views} views of {args.width}x{args.height} ({args.scene})")
+    try:
+        if args.scene not in scenes.SCENES and args.scene in envs.tasks():
+            # A task without a registered scene (its camera follows the robot): render the env's own view.
+            env = envs.make(args.scene, args.num_envs, device=device, image_size=(args.height, args.width))
+            res, views = env.render(), args.num_envs
+        else:
+            scene = scenes.build_scene(args.scene, args.num_envs, device=device)
+            renderer = Renderer(scene.model, args.width, args.height, cameras=scene.cameras, props=scene.props)
+            res, views = renderer.render(scene.state), renderer.num_views
+    except (ValueError, TypeError) as err:
+        parser.error(str(err))
+    out = Path(args.out)
+    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
+    iio.imwrite(tmp, image_grid(res.rgb))
+    os.replace(tmp, out)
+    print(f"wrote {args.out}: {views} views of {args.width}x{args.height} ({args.scene})")
 
 
 if __name__ == "__main__":
