@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import warp as wp
 
 import newton
 from saft_warp.envs.reach import FRANKA_ASSET, load_robot

@@ -1,0 +1,131 @@
+"""The main job on the GPU: CartPole learning curve on the ground truth, and the speed of VLM-reward runs.
+
+1. ``gt``: PPO on the ground truth until the pole balances; the curve (ground-truth return and upright fraction
+   per iteration) goes into the results file.
+2. ``base`` and ``saft-cal`` with ViT-B-16 (random weights: the speed does not depend on them) at 1024 worlds:
+   env-steps/s of whole iterations (simulation, rendering, VLM reward, PPO, and for SAFT the adapter update),
+   beside the reward path's own images/s measured in the same process on the same model.
+
+Targets (issue 8, one H100): base at least 90 % of the reward path's images/s; a SAFT iteration at most 1.25x
+the wall-clock of a base iteration.
+
+    python bench/train.py                        # GPU: writes bench/results/train_cartpole.json
+    python bench/train.py --device cpu --quick   # checks the script on the CPU, writes nothing
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from saft_warp import train
+
+
+def run(argv: list[str], log_dir: str, name: str) -> list[dict]:
+    cfg = train.parse_config([*argv, "--log-dir", log_dir, "--run-name", name, "--quiet"], train.build_parser())
+    trainer = train.Trainer(cfg)
+    trainer.run()
+    with (Path(log_dir) / name / "progress.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def reward_path_images_per_s(vlm: str, device: str, batch: int, size: int, reps: int) -> float:
+    from saft_warp import vlm as vlm_mod
+
+    arch, tag = train.split_vlm_name(vlm)
+    model = vlm_mod.load_reward_model(arch, pretrained=tag, device=device, goal="pole vertically upright")
+    pixels = torch.randn(batch, 3, size, size, device=device,
+                         dtype=torch.bfloat16 if device.startswith("cuda") else torch.float32)
+    for _ in range(3):
+        model.reward(pixels)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(reps):
+        model.reward(pixels)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return batch * reps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes on any device (to check the script)")
+    parser.add_argument("--gt-iterations", type=int, default=150, help="PPO iterations of the ground-truth run")
+    parser.add_argument("--speed-iterations", type=int, default=6, help="iterations of each VLM-reward run")
+    parser.add_argument("--num-envs", type=int, default=1024)
+    parser.add_argument("--vlm", default="ViT-B-16:random", help="reward model of the speed runs")
+    parser.add_argument("--out", default=None, help="JSON path; default bench/results/train_cartpole.json")
+    args = parser.parse_args()
+    quick = args.quick
+    envs_n = 8 if quick else args.num_envs
+    vlm = "tiny-random" if quick else args.vlm
+    common = ["--task", "cartpole", "--device", args.device, "--num-envs", str(envs_n), "--epic-interval", "0",
+              "--save-interval", "100000"]
+    result: dict = {"gpu": torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu",
+                    "torch": torch.__version__, "num_envs": envs_n, "vlm": vlm, "date": time.strftime("%Y-%m-%d")}
+    with tempfile.TemporaryDirectory() as log_dir:
+        # 1. the ground-truth curve
+        t0 = time.perf_counter()
+        gt_rows = run([*common, "--method", "gt", "--iterations", str(3 if quick else args.gt_iterations)],
+                      log_dir, "gt")
+        result["gt"] = {
+            "wall_s": time.perf_counter() - t0,
+            "iteration": [int(r["iteration"]) for r in gt_rows],
+            "gt_return": [float(r["gt_return"]) for r in gt_rows],
+            "upright_fraction": [float(r.get("Task_upright_fraction", "nan")) for r in gt_rows],
+            "env_steps_per_s": [float(r["env_steps_per_s"]) for r in gt_rows],
+        }
+        tail = gt_rows[-10:]
+        result["gt"]["final_upright_fraction"] = statistics.mean(float(r["Task_upright_fraction"]) for r in tail)
+        finished = [float(r["gt_return"]) for r in tail if r["gt_return"] != "nan"]
+        result["gt"]["final_gt_return"] = statistics.mean(finished) if finished else float("nan")
+        print(f"gt: final return {result['gt']['final_gt_return']:.2f}, upright "
+              f"{result['gt']['final_upright_fraction']:.3f} after {len(gt_rows)} iterations", flush=True)
+        # 2. speed of base and saft-cal
+        size = 32 if quick else 224
+        result["reward_path_images_per_s"] = reward_path_images_per_s(vlm, args.device, envs_n, size,
+                                                                      3 if quick else 20)
+        for method in ("base", "saft-cal"):
+            rows = run([*common, "--method", method, "--vlm", vlm, "--pretrain-updates", "0", "--iterations",
+                        str(2 if quick else args.speed_iterations)], log_dir, method)
+            steady = rows[1:]  # the first iteration compiles kernels and captures graphs
+            result[method] = {
+                "env_steps_per_s": statistics.mean(float(r["env_steps_per_s"]) for r in steady),
+                "iteration_s": statistics.mean(float(r["iteration_s"]) for r in steady),
+                "gpu_mem_gb": max(float(r["gpu_mem_gb"]) for r in rows),
+                "per_iteration": rows,
+            }
+            print(f"{method}: {result[method]['env_steps_per_s']:,.0f} env-steps/s, "
+                  f"{result[method]['iteration_s']:.2f} s per iteration", flush=True)
+    base, saft = result["base"], result["saft-cal"]
+    result["targets"] = {
+        "base_over_reward_path": base["env_steps_per_s"] / result["reward_path_images_per_s"],
+        "base_over_reward_path_target": 0.9,
+        "saft_over_base_wall_clock": saft["iteration_s"] / base["iteration_s"],
+        "saft_over_base_wall_clock_target": 1.25,
+    }
+    print(json.dumps(result["targets"], indent=1))
+    if quick and args.out is None:
+        print("--quick: no JSON written (pass --out to write one)")
+        return
+    out = Path(args.out or Path(__file__).parent / "results" / "train_cartpole.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
