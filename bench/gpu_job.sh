@@ -3,7 +3,8 @@
 # arrive as wheels (see ../shared/hooks/device/pack-wheels.sh) in /tmp/site. This script lays the package out as
 # pip would (kernels/ -> saft_warp/kernels, assets/ -> saft_warp/assets) under /tmp/src without needing
 # setuptools there, then runs each named benchmark with its own time limit, results and logs under $OUT.
-#   bash bench/gpu_job.sh render:200 envs:200 reach:90
+#   bash bench/gpu_job.sh render:200 envs:200:--min-time+0.2 reach:90   (NAME:SECONDS[:ARGS, '+' for spaces])
+# With no job it only installs the layout and checks the imports.
 set -u
 root=$(cd "$(dirname "$0")/.." && pwd)
 out=${OUT:-/tmp/out}
@@ -13,10 +14,13 @@ rm -rf /tmp/src/saft_warp && cp -r "$root/saft_warp" /tmp/src/ && cp -r "$root/k
 export PYTHONPATH=/tmp/src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 python -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" 2>&1 | tail -1 | tee -a "$out/gpu.txt"
+python -c "import warp as wp; wp.init(); print('warp devices', wp.get_devices()); import saft_warp.kernels.raster, open_clip, rsl_rl; print('imports ok')" 2>&1 | tail -2
 for job in "$@"; do
-  name=${job%%:*}; limit=${job##*:}; shift_args=""
-  echo "=== $name (limit ${limit}s)"
+  IFS=: read -r name limit extra <<< "$job"
+  extra=${extra//+/ }
+  echo "=== $name (limit ${limit}s) $extra"
   start=$(date +%s)
-  (cd "$root" && timeout "$limit" python "bench/$name.py" --out "$out/$name.json") > "$out/$name.log" 2>&1
+  # shellcheck disable=SC2086
+  (cd "$root" && timeout "$limit" python "bench/$name.py" --out "$out/$name.json" $extra) > "$out/$name.log" 2>&1
   echo "rc=$? after $(( $(date +%s) - start ))s"; tail -n 25 "$out/$name.log"
 done
