@@ -467,7 +467,6 @@ class Trainer:
         from saft_warp import envs
 
         self.device = resolve_device(cfg.device)
-        task_cfg = envs.task_config(cfg.task)
         self.resume_state = None
         if cfg.resume is not None:
             ckpt_path = find_checkpoint(cfg.resume)
@@ -477,6 +476,7 @@ class Trainer:
             cfg = dataclasses.replace(saved, iterations=cfg.iterations, device=cfg.device, quiet=cfg.quiet,
                                       resume=str(ckpt_path))
             self.run_dir = ckpt_path.parent
+        task_cfg = envs.task_config(cfg.task)
         self.cfg = cfg = task_defaults(cfg, task_cfg)
         if self.resume_state is None:
             name = cfg.run_name or f"{cfg.task}_{cfg.method}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
@@ -582,6 +582,8 @@ class Trainer:
             gts.append(env.gt_reward().index_select(0, idx).clone())
         self.eval_pixels = torch.cat(frames)[: cfg.epic_states]
         self.eval_gt = torch.cat(gts)[: cfg.epic_states]
+        # Kept beside the checkpoints (once, not in each), so that a resumed run scores the same set.
+        atomic_torch_save({"pixels": self.eval_pixels, "gt": self.eval_gt}, self.run_dir / "eval_set.pt")
         env.reset()
 
     @torch.no_grad()
@@ -643,7 +645,6 @@ class Trainer:
             "rng": rng_state(),
             "pretrained": self.pretrained,
             "queries": self.queries,
-            "eval": {"pixels": self.eval_pixels, "gt": self.eval_gt},
         }
         if self.reward_model is not None:
             state["reward_model"] = self.reward_model.state_dict()
@@ -666,7 +667,10 @@ class Trainer:
             self.updater.oracle.queries_used = state["updater"]["queries"]
         if self.sampler is not None:
             self.sampler.load_state_dict(state["sampler"])
-        self.eval_pixels, self.eval_gt = state["eval"]["pixels"], state["eval"]["gt"]
+        eval_file = self.run_dir / "eval_set.pt"
+        if eval_file.exists():
+            saved = torch.load(eval_file, map_location=self.device)
+            self.eval_pixels, self.eval_gt = saved["pixels"], saved["gt"]
         self.pretrained = state["pretrained"]
         self.queries = state["queries"]
         self.start_iteration = state["iteration"]

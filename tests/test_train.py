@@ -66,9 +66,12 @@ def test_cal_methods_refuse_a_task_without_positives(tmp_path, capsys):
     assert "no CAL positives" in capsys.readouterr().err
 
 
-def test_resume_continues_with_identical_losses(tmp_path):
-    straight = run(tmp_path, "--method", "saft-cal", "--iterations", "4", "--save-interval", "2", name="straight")
-    first = run(tmp_path, "--method", "saft-cal", "--iterations", "2", "--save-interval", "2", name="resumed")
+@pytest.mark.parametrize("task,method", [("cartpole", "saft-cal"), ("mountaincar", "saft-rlr")])
+def test_resume_continues_with_identical_losses(tmp_path, task, method):
+    args = ("--task", task, "--method", method, "--save-interval", "2")
+    straight = run(tmp_path, *args, "--iterations", "4", name="straight")
+    first = run(tmp_path, *args, "--iterations", "2", name="resumed")
+    # Only the checkpoint is named: the task, method and every setting come from the saved run.
     assert train.main(["--resume", str(first), "--iterations", "4", "--quiet", "--device", "cpu"]) == 0
     a, b = rows(straight), rows(first)
     assert [r["iteration"] for r in b] == ["0", "1", "2", "3"]
