@@ -1,0 +1,373 @@
+"""Training runs driven in-process through the main job (``saft_warp.train.Trainer``), for the evaluation and
+the experiments: start, reuse or resume a run folder, read its progress.csv, load its reward model.
+
+Nothing here trains by itself: :func:`run_training` builds a ``Trainer`` from a ``TrainConfig`` and calls
+``run()``. A run folder whose saved config equals the requested one is reused when its final checkpoint
+exists and resumed (``--resume``, exact) when it stopped early; any other folder of that name is replaced.
+
+``keep_pretrained=True`` runs a reward-model method in two legs: ``iterations=0`` first, which pretrains to the
+operating point and saves ``checkpoint_0.pt`` (the reward model *before* SAFT), then an exact resume to the
+requested length (the final checkpoint holds the reward model *after* SAFT).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import gc
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from saft_warp import train
+
+# Fields that may differ between a saved run and a request for the same run: the length (a longer request
+# resumes the run), how it was resumed, the progress bar, and where the folder is (it may have been moved).
+_NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name")
+
+
+def _doc(default: Any, doc: str) -> Any:
+    return field(default=default, metadata={"doc": doc})
+
+
+@dataclass
+class GtPolicyConfig:
+    """The short ``--method gt`` run trained when no gt policy checkpoint is given."""
+
+    iterations: int = _doc(200, "PPO iterations of the main job")
+    num_envs: int | None = _doc(None, "worlds (None: the task's default)")
+    rollout_steps: int | None = _doc(None, "steps per rollout (None: the task's default)")
+    hidden: str = _doc("256,256,256", "actor and critic MLP sizes")
+    seed: int = _doc(0, "seed of the run")
+
+
+@dataclass
+class RunResult:
+    """One finished training run."""
+
+    run_dir: Path
+    """The run folder (progress.csv, checkpoints, config.json)."""
+    config: dict
+    """The run's configuration with the task defaults filled in (TrainConfig fields)."""
+    rows: list[dict[str, float]]
+    """progress.csv, one dict of floats per iteration."""
+    final_checkpoint: Path
+    """checkpoint_<iterations>.pt: policy and reward model at the end."""
+    pretrained_checkpoint: Path | None
+    """checkpoint_0.pt: the reward model after pretraining, before any SAFT update (keep_pretrained runs)."""
+    wall_s: float
+    """Seconds this call spent training (0 when the run was reused as it was)."""
+    reused: bool
+    """True when the finished run folder was reused without training."""
+
+
+class ReportingTrainer(train.Trainer):
+    """The main job's Trainer, printing one progress line every ``report_every`` iterations."""
+
+    report_every: int = 0
+    label: str = ""
+
+    def iteration(self, it: int, writer: Any, log: Any) -> dict:
+        row = super().iteration(it, writer, log)
+        done = it + 1
+        if self.report_every and (done % self.report_every == 0 or done == self.cfg.iterations):
+            epic = row.get("epic")
+            print(f"    {self.label} iteration {done}/{self.cfg.iterations}: gt_reward {row['gt_reward']:+.4g}, "
+                  f"vlm_reward {row['vlm_reward']:+.4g}" + (f", epic {epic:.4f}" if epic is not None else "")
+                  + f", {row['env_steps_per_s']:.0f} env-steps/s", flush=True)
+        return row
+
+
+def filled_config(cfg: train.TrainConfig) -> train.TrainConfig:
+    """``cfg`` with the task's defaults filled in, as the Trainer saves it (config.json)."""
+    from saft_warp import envs
+
+    return train.task_defaults(cfg, envs.task_config(cfg.task))
+
+
+def _same_run(saved: dict, wanted: train.TrainConfig) -> bool:
+    mine = dataclasses.asdict(wanted)
+    return all(saved.get(k) == v for k, v in mine.items() if k not in _NOT_IDENTITY) and set(saved) == set(mine)
+
+
+def _checkpoints(run_dir: Path) -> dict[int, Path]:
+    found = {}
+    for p in run_dir.glob("checkpoint_*.pt"):
+        try:
+            found[int(p.stem.split("_")[1])] = p
+        except (IndexError, ValueError):
+            continue
+    return found
+
+
+def run_training(cfg: train.TrainConfig, keep_pretrained: bool = False, report_every: int = 0,
+                 label: str = "") -> RunResult:
+    """Train (or reuse, or resume) the run ``cfg.log_dir / cfg.run_name`` through the main job's Trainer.
+
+    ``keep_pretrained``: for methods with a reward model, also keep ``checkpoint_0.pt`` (after pretraining,
+    before SAFT); see the module doc. ``report_every``: print a progress line every K iterations (0: never)."""
+    if not cfg.run_name:
+        raise ValueError("run_training needs cfg.run_name (one folder per run)")
+    wanted = filled_config(dataclasses.replace(cfg, resume=None))
+    run_dir = Path(cfg.log_dir) / cfg.run_name
+    keep_pretrained = keep_pretrained and cfg.method != "gt"
+    saved = None
+    if (run_dir / "config.json").is_file():
+        try:
+            saved = json.loads((run_dir / "config.json").read_text())
+        except json.JSONDecodeError:
+            saved = None
+    ckpts = _checkpoints(run_dir) if run_dir.is_dir() else {}
+    matches = saved is not None and _same_run(saved, wanted) and (not keep_pretrained or 0 in ckpts)
+    t0 = time.perf_counter()
+    reused = False
+    if matches and cfg.iterations in ckpts:
+        reused = True
+        print(f"  reusing {run_dir} (finished)", flush=True)
+    elif matches and ckpts and max(ckpts) < cfg.iterations:
+        print(f"  resuming {run_dir} from iteration {max(ckpts)}", flush=True)
+        _train(_resume_config(cfg, run_dir), report_every, label)
+    else:
+        if run_dir.exists():
+            print(f"  replacing {run_dir} (it holds a run with other settings, or no checkpoint)", flush=True)
+            shutil.rmtree(run_dir)
+        if keep_pretrained and cfg.iterations > 0:
+            _train(dataclasses.replace(cfg, iterations=0, resume=None), report_every, label)
+            _train(_resume_config(cfg, run_dir), report_every, label)
+        else:
+            _train(dataclasses.replace(cfg, resume=None), report_every, label)
+    ckpts = _checkpoints(run_dir)
+    if cfg.iterations not in ckpts:
+        raise RuntimeError(f"run {run_dir} ended without checkpoint_{cfg.iterations}.pt")
+    return RunResult(
+        run_dir=run_dir,
+        config=json.loads((run_dir / "config.json").read_text()) | {"iterations": cfg.iterations},
+        rows=read_progress(run_dir),
+        final_checkpoint=ckpts[cfg.iterations],
+        pretrained_checkpoint=ckpts.get(0) if keep_pretrained else None,
+        wall_s=0.0 if reused else time.perf_counter() - t0,
+        reused=reused,
+    )
+
+
+def _resume_config(cfg: train.TrainConfig, run_dir: Path) -> train.TrainConfig:
+    # The Trainer takes everything else from the checkpoint; the task is passed too because it reads the task's
+    # defaults before it opens the checkpoint.
+    return train.TrainConfig(task=cfg.task, resume=str(run_dir), iterations=cfg.iterations, device=cfg.device,
+                             quiet=cfg.quiet)
+
+
+def _train(cfg: train.TrainConfig, report_every: int, label: str) -> None:
+    trainer = ReportingTrainer(cfg)
+    trainer.report_every = report_every
+    trainer.label = label
+    try:
+        trainer.run()
+    finally:
+        del trainer
+        if str(cfg.device).startswith("cuda"):
+            # The Trainer holds reference cycles (rsl-rl's update is wrapped in a closure over it): free its GPU
+            # buffers, reward model and graphs now, before the next run allocates its own. (A full collection
+            # takes about a second: worth it only where memory is scarce.)
+            gc.collect()
+            torch.cuda.empty_cache()
+
+
+def read_progress(run_dir: Path) -> list[dict[str, float]]:
+    """progress.csv as floats (empty cells and 'nan' become NaN); [] when the run has no iteration."""
+    path = Path(run_dir) / "progress.csv"
+    if not path.is_file():
+        return []
+    out = []
+    with path.open() as f:
+        for row in csv.DictReader(f):
+            parsed = {}
+            for k, v in row.items():
+                try:
+                    parsed[k] = float(v) if v not in ("", None) else math.nan
+                except ValueError:
+                    parsed[k] = math.nan
+            out.append(parsed)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reward models of runs
+# ----------------------------------------------------------------------------------------------------------------
+class RewardModelPool:
+    """Reward models built as the Trainer builds them, one per (backbone, task prompts, alpha, device), reused:
+    loading a checkpoint only swaps the adapters in (``load_state_dict``)."""
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+        self._models: dict[tuple, Any] = {}
+
+    def get(self, task: str, vlm: str, vlm_checkpoint: str | None = None, alpha: float = 0.0, seed: int = 0) -> Any:
+        """The model for ``task``'s prompts with fresh (zero-effect) adapters."""
+        # Random-initialised backbones differ per seed; pretrained ones are shared by all seeds.
+        random_weights = vlm == "tiny-random" or vlm.endswith(":random")
+        key = (task, vlm, vlm_checkpoint, float(alpha), seed if random_weights else None)
+        if key not in self._models:
+            self._models[key] = build_reward_model(task, vlm, vlm_checkpoint, alpha, seed, self.device)
+        model = self._models[key]
+        _zero_adapters(model)
+        return model
+
+    def from_checkpoint(self, path: str | Path, task: str | None = None) -> Any:
+        """The reward model of a training checkpoint (file or run folder), adapters loaded; with ``task``, the
+        checkpoint must be of that task."""
+        state = load_checkpoint(path, self.device)
+        cfg = state["config"]
+        if task is not None and cfg["task"] != task:
+            raise ValueError(f"{path} is a {cfg['task']} run, not {task}")
+        if state.get("reward_model") is None:
+            raise ValueError(f"checkpoint {path} (method {cfg['method']}) has no reward model")
+        vlm = train.default_vlm(train.TrainConfig(**cfg))
+        model = self.get(cfg["task"], vlm, cfg["vlm_checkpoint"], cfg["alpha"], cfg["seed"])
+        model.load_state_dict({**state["reward_model"], "optimizer": None})
+        return model
+
+    def from_path(self, path: str | Path, task: str, vlm: str, vlm_checkpoint: str | None = None,
+                  alpha: float = 0.0) -> Any:
+        """A saved adapter directory (``save_adapter``; loaded into ``vlm``), or a training checkpoint file or run
+        folder (its own backbone and alpha), for ``task``."""
+        path = Path(path)
+        if path.is_dir() and (path / "adapter_config.json").is_file():
+            model = self.get(task, vlm, vlm_checkpoint, alpha)
+            model.load_adapter(path)
+            return model
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such adapter directory, checkpoint file or run folder")
+        return self.from_checkpoint(path, task)
+
+
+def build_reward_model(task: str, vlm: str, vlm_checkpoint: str | None, alpha: float, seed: int, device: str) -> Any:
+    """A reward model for ``task`` exactly as ``Trainer`` builds it (same backbone name handling, prompts, LoRA)."""
+    from saft_warp import envs
+    from saft_warp import vlm as vlm_module
+
+    task_cfg = envs.task_config(task)
+    arch, tag = train.split_vlm_name(vlm)
+    return vlm_module.load_reward_model(arch, pretrained=tag, device=device, goal=task_cfg.goal_prompt,
+                                        baseline=task_cfg.baseline_prompt, alpha=alpha, checkpoint=vlm_checkpoint,
+                                        lora=True, seed=seed)
+
+
+def _zero_adapters(model: Any) -> None:
+    # peft initialises B = 0, so zeroing B gives the base model exactly (A stays as initialised).
+    with torch.no_grad():
+        for name, p in model.visual.named_parameters():
+            if p.requires_grad and "lora_B" in name:
+                p.zero_()
+    model.mark_adapters_changed()
+
+
+def checkpoint_file(path: str | Path) -> Path:
+    """A checkpoint file, or the newest ``checkpoint_*.pt`` of a run folder (FileNotFoundError naming it)."""
+    try:
+        return train.find_checkpoint(str(path))
+    except FileNotFoundError as err:
+        raise FileNotFoundError(str(err).replace("--resume ", "")) from None
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """A training checkpoint (file, or the newest of a run folder) as a dict; clear errors otherwise."""
+    ckpt = checkpoint_file(path)
+    try:
+        state = torch.load(ckpt, map_location=device, weights_only=False)
+    except Exception as err:  # not a torch file, truncated...
+        raise ValueError(f"{ckpt} is not a saft-warp training checkpoint: {type(err).__name__}: {err}") from None
+    if not isinstance(state, dict) or "config" not in state or "ppo" not in state:
+        raise ValueError(f"{ckpt} is not a saft-warp training checkpoint (no config / ppo entries)")
+    return state
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Run sizes: tiny (CPU smoke, seconds), quick (one GPU, minutes), full (the paper's settings, hours)
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class RunSize:
+    """How big the training runs and evaluation sets of one size are (None: the task's default, the paper's)."""
+
+    iterations: int = _doc(200, "PPO iterations per run")
+    num_envs: int | None = _doc(None, "worlds per run")
+    rollout_steps: int | None = _doc(None, "steps per rollout")
+    pretrain_updates: int | None = _doc(None, "adapter pretraining updates (the operating point)")
+    pretrain_batch: int = _doc(32, "frames per pretraining update")
+    hidden: str = _doc("256,256,256", "actor and critic MLP sizes")
+    cal_samples: int = _doc(64, "CAL anchors per rollout")
+    rlr_windows: int = _doc(2, "RLR windows per rollout")
+    rlr_window: int | None = _doc(None, "RLR window length")
+    pbrl_pairs: int = _doc(64, "PbRL oracle pairs per rollout")
+    epic_interval: int = _doc(10, "the run's own EPIC (random-policy set) every K iterations; 0: never")
+    epic_states: int = _doc(512, "states of the run's own EPIC set (checkpoints store their frames)")
+    seeds: tuple[int, ...] = _doc((0, 1, 2, 3, 4), "seeds per configuration")
+    eval_random: int = _doc(1000, "evaluation-set states from the random policy")
+    eval_policy: int = _doc(1000, "evaluation-set states from the gt policy")
+    eval_envs: int = _doc(64, "worlds rolled out while collecting the evaluation set")
+    eval_horizon: int | None = _doc(None, "steps per evaluation-set half (None: one episode)")
+    scorer_batch: int = _doc(256, "states rendered and scored at once")
+    gt_policy: GtPolicyConfig = _doc(None, "the gt policy trained for the evaluation set when none is given")
+    per_task: dict = _doc(None, "task -> {field: value} overriding the above (and 'gt_policy' fields)")
+
+    def for_task(self, task: str) -> RunSize:
+        """This size with ``task``'s overrides applied."""
+        over = dict((self.per_task or {}).get(task, {}))
+        gt_over = over.pop("gt_policy", {})
+        gt = dataclasses.replace(self.gt_policy or GtPolicyConfig(), **gt_over)
+        return dataclasses.replace(self, **over, gt_policy=gt, per_task=None)
+
+
+SIZES: dict[str, RunSize] = {
+    # Seconds per run on a shared CPU core with the tiny-random model.
+    "tiny": RunSize(
+        iterations=3, num_envs=4, rollout_steps=4, pretrain_updates=2, pretrain_batch=4, hidden="16,16",
+        cal_samples=4, rlr_windows=1, rlr_window=4, pbrl_pairs=4, epic_interval=0, epic_states=8, seeds=(0,),
+        eval_random=8, eval_policy=8, eval_envs=4, eval_horizon=6, scorer_batch=8,
+        gt_policy=GtPolicyConfig(iterations=2, num_envs=4, rollout_steps=4, hidden="16,16"),
+        # Reach's past-observation negative lies 8 steps back: its rollouts must be longer than that.
+        per_task={"reach": {"rollout_steps": 12, "eval_horizon": 12}},
+    ),
+    # Minutes on one H100 with ViT-B-16: the paper's worlds, rollouts and operating point, fewer iterations.
+    "quick": RunSize(
+        iterations=40, seeds=(0,), epic_states=256,
+        gt_policy=GtPolicyConfig(iterations=60, num_envs=256),
+        per_task={
+            # 1000-step rollouts of 9 worlds are a minute per iteration: shorter rollouts, more worlds.
+            "mountaincar": {"iterations": 20, "num_envs": 16, "rollout_steps": 128, "rlr_window": 64,
+                            "gt_policy": {"rollout_steps": 128}},
+            "reach": {"iterations": 30},
+            "repose": {"iterations": 20, "num_envs": 256},
+        },
+    ),
+    "full": RunSize(gt_policy=GtPolicyConfig()),
+}
+
+
+def size_named(name: str) -> RunSize:
+    if name not in SIZES:
+        raise ValueError(f"unknown size {name!r}; sizes: {sorted(SIZES)}")
+    return SIZES[name]
+
+
+def train_config(task: str, method: str, size: RunSize, seed: int, device: str, log_dir: str | Path, run_name: str,
+                 vlm: str = "auto", vlm_checkpoint: str | None = None, quiet: bool = True,
+                 **fields: Any) -> train.TrainConfig:
+    """The main job's TrainConfig of one run at ``size`` (already ``for_task``); ``fields`` override any field."""
+    base = dict(
+        task=task, method=method, seed=seed, device=device, vlm=vlm, vlm_checkpoint=vlm_checkpoint,
+        iterations=size.iterations, num_envs=size.num_envs, rollout_steps=size.rollout_steps,
+        pretrain_updates=size.pretrain_updates, pretrain_batch=size.pretrain_batch, hidden=size.hidden,
+        cal_samples=size.cal_samples, rlr_windows=size.rlr_windows, rlr_window=size.rlr_window,
+        pbrl_pairs=size.pbrl_pairs, epic_interval=size.epic_interval, epic_states=size.epic_states,
+        log_dir=str(log_dir), run_name=run_name, quiet=quiet,
+    )
+    base.update(fields)
+    base["save_interval"] = max(int(base["iterations"]), 1)  # one checkpoint at the end (and 0 when kept)
+    return train.TrainConfig(**base)

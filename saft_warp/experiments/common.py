@@ -1,0 +1,331 @@
+"""What every experiment shares: the command-line flags, the plan of training runs (each one a run of the main
+job through ``saft_warp.eval.runs.run_training``, one folder per run under ``results/NAME/runs/``), EPIC of
+a run's reward model on the task's cached evaluation set, aggregation over seeds, and the result files."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from saft_warp.eval import results, runs, sets
+
+SIZE_NAMES = ("tiny", "quick", "full")
+
+
+def int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one integer")
+    return values
+
+
+def float_list(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def str_list(text: str) -> list[str]:
+    values = [v.strip() for v in text.split(",") if v.strip()]
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one name")
+    return values
+
+
+def add_common_flags(p: argparse.ArgumentParser) -> None:
+    """The flags every experiment takes: sizes, budgets, where things go."""
+    p.add_argument("--quick", action="store_true", help="the one-GPU size (minutes; same table and figure)")
+    p.add_argument("--tiny", action="store_true", help="tiny-random model, a handful of worlds, a few iterations: "
+                                                      "seconds per run on the CPU (smoke test; overrides --quick)")
+    p.add_argument("--device", default="auto", help="cuda:0, cpu or auto")
+    p.add_argument("--out-dir", default="results", help="results go to OUT_DIR/NAME/")
+    p.add_argument("--cache-dir", default=None,
+                   help="evaluation sets and gt policies (default: OUT_DIR/eval/cache, git-ignored)")
+    p.add_argument("--tasks", type=str_list, default=None, help="comma-separated tasks (default: the experiment's)")
+    p.add_argument("--seeds", type=int_list, default=None, help="comma-separated seeds (default: the size's)")
+    p.add_argument("--iterations", type=int, default=None, help="PPO iterations per run (default: the size's)")
+    p.add_argument("--num-envs", type=int, default=None, help="worlds per run (default: the size's / task's)")
+    p.add_argument("--rollout-steps", type=int, default=None, help="steps per rollout (default: the size's / task's)")
+    p.add_argument("--pretrain-updates", type=int, default=None, help="pretraining updates (default: the task's)")
+    p.add_argument("--eval-states", type=int, default=None, help="EPIC evaluation states, half random, half gt "
+                                                                 "policy (default 2000)")
+    p.add_argument("--vlm", default=None, help="reward model (default: auto = LAION ViT-B-16 on disk; tiny-random "
+                                              "with --tiny)")
+    p.add_argument("--vlm-checkpoint", default=None, help="local open_clip weights for --vlm")
+    p.add_argument("--gt-policy", action="append", default=[], metavar="[TASK=]PATH",
+                   help="--method gt checkpoint for a task's EPIC set (repeatable; default: train a short one)")
+
+
+@dataclass
+class RunSpec:
+    """One training run of an experiment."""
+
+    task: str
+    method: str
+    seed: int
+    tag: str = ""
+    """Distinguishes runs of one (task, method, seed) (e.g. 'beta0.25'); part of the folder name."""
+    fields: dict = field(default_factory=dict)
+    """TrainConfig fields beyond the size's (e.g. {"beta": 0.25})."""
+    keep_pretrained: bool = False
+    """Keep checkpoint_0 (the reward model before SAFT) for EPIC before/after."""
+    vlm: str | None = None
+    """Backbone for this run (default: the experiment's --vlm)."""
+    vlm_checkpoint: str | None = None
+
+    @property
+    def name(self) -> str:
+        return "_".join(p for p in (self.task, self.method, self.tag, f"s{self.seed}") if p)
+
+
+class Context:
+    """One experiment invocation: flags, sizes, the runs it trains, EPIC, result files."""
+
+    def __init__(self, name: str, args: argparse.Namespace) -> None:
+        from saft_warp import train
+
+        self.name = name
+        self.args = args
+        self.size_name = "tiny" if args.tiny else "quick" if args.quick else "full"
+        self.device = train.resolve_device(args.device)
+        self.out_dir = Path(args.out_dir) / name
+        self.runs_dir = self.out_dir / "runs"
+        self.cache_dir = Path(args.cache_dir) if args.cache_dir else Path(args.out_dir) / "eval" / "cache"
+        self.vlm = args.vlm or ("tiny-random" if args.tiny else "auto")
+        self.started = time.time()
+        self.results: dict[str, runs.RunResult] = {}
+        self._pool: runs.RewardModelPool | None = None
+        self._scorers = None
+        self._eval_sets: dict[str, sets.EvalSet] = {}
+        self._gt_policies = self._parse_gt_policies(args.gt_policy)
+        self.tasks_left_out: list[str] = []
+        self._done = 0
+        self._planned = 0
+        self._train_s = 0.0
+
+    # -- sizes -----------------------------------------------------------------------------------------------
+    def size(self, task: str) -> runs.RunSize:
+        """The size's settings for ``task`` with the command line's overrides applied."""
+        size = runs.size_named(self.size_name).for_task(task)
+        a = self.args
+        over = {k: getattr(a, k) for k in ("iterations", "num_envs", "rollout_steps", "pretrain_updates")
+                if getattr(a, k) is not None}
+        if a.eval_states is not None:
+            over["eval_random"] = a.eval_states // 2
+            over["eval_policy"] = a.eval_states - a.eval_states // 2
+        return dataclasses.replace(size, **over)
+
+    def seeds(self, paper_seeds: int | None = None) -> list[int]:
+        """--seeds, else the size's; ``paper_seeds``: how many the paper used for this experiment (full size)."""
+        if self.args.seeds is not None:
+            return list(self.args.seeds)
+        if self.size_name == "full" and paper_seeds is not None:
+            return list(range(paper_seeds))
+        return list(runs.size_named(self.size_name).seeds)
+
+    def tasks(self, tiny: list[str], quick: list[str], full: list[str]) -> list[str]:
+        """--tasks, else the size's default list (tasks not registered yet are left out of the default)."""
+        from saft_warp import envs
+
+        if self.args.tasks is not None:
+            unknown = [t for t in self.args.tasks if t not in envs.tasks()]
+            if unknown:
+                raise ValueError(f"unknown or unavailable task(s) {unknown}; available: {list(envs.tasks())}")
+            return list(self.args.tasks)
+        chosen = {"tiny": tiny, "quick": quick, "full": full}[self.size_name]
+        for task in chosen:
+            if task not in envs.tasks() and task not in self.tasks_left_out:
+                print(f"  task {task} is not available (not registered in saft_warp.envs): left out", flush=True)
+                self.tasks_left_out.append(task)
+        return [t for t in chosen if t in envs.tasks()]
+
+    # -- runs ------------------------------------------------------------------------------------------------
+    def train_all(self, specs: list[RunSpec]) -> list[runs.RunResult]:
+        """Train (or reuse) every run of the plan in order, printing progress and an estimate of the time left."""
+        self._planned += len(specs)
+        return [self.train(spec) for spec in specs]
+
+    def train(self, spec: RunSpec) -> runs.RunResult:
+        if spec.name in self.results:
+            return self.results[spec.name]
+        size = self.size(spec.task)
+        cfg = runs.train_config(spec.task, spec.method, size, spec.seed, self.device, self.runs_dir, spec.name,
+                                vlm=spec.vlm or self.vlm,
+                                vlm_checkpoint=spec.vlm_checkpoint or self.args.vlm_checkpoint, **spec.fields)
+        self._planned = max(self._planned, self._done + 1)
+        pretrain = runs.filled_config(cfg).pretrain_updates if spec.method != "gt" else 0
+        print(f"[{self.name} {self._done + 1}/{self._planned}] {spec.name}: "
+              + (f"{pretrain} pretraining updates, then " if pretrain else "") + f"{cfg.iterations} iterations",
+              flush=True)
+        result = runs.run_training(cfg, keep_pretrained=spec.keep_pretrained,
+                                   report_every=max(1, cfg.iterations // 5), label=spec.name)
+        self._done += 1
+        self._train_s += result.wall_s
+        elapsed = time.time() - self.started
+        left = self._planned - self._done
+        eta = f", about {left * self._train_s / max(self._done, 1) / 60:.1f} min left" if left else ""
+        print(f"  {spec.name}: {'reused' if result.reused else f'{result.wall_s:.1f} s'}; "
+              f"{elapsed / 60:.1f} min elapsed{eta}", flush=True)
+        self.results[spec.name] = result
+        return result
+
+    # -- EPIC --------------------------------------------------------------------------------------------------
+    @property
+    def pool(self) -> runs.RewardModelPool:
+        if self._pool is None:
+            self._pool = runs.RewardModelPool(self.device)
+        return self._pool
+
+    def eval_set(self, task: str) -> sets.EvalSet:
+        """The task's EPIC evaluation set (cached on disk; the gt policy from --gt-policy or trained)."""
+        if task not in self._eval_sets:
+            size = self.size(task)
+            cfg = sets.EvalSetConfig(task=task, random_states=size.eval_random, policy_states=size.eval_policy,
+                                     num_envs=size.eval_envs, horizon=size.eval_horizon, seed=0, device=self.device,
+                                     cache_dir=str(self.cache_dir))
+            self._eval_sets[task] = sets.load_or_build(cfg, gt_policy=self._gt_policies.get(task),
+                                                       gt_training=size.gt_policy)
+        return self._eval_sets[task]
+
+    def prepare_eval_sets(self, tasks: list[str]) -> None:
+        """Build (or read) the tasks' evaluation sets before any training, so a problem shows at once."""
+        for task in tasks:
+            self.eval_set(task)
+
+    def epic(self, task: str, checkpoint: Path | None) -> dict[str, float]:
+        """EPIC of a checkpoint's reward model on the task's evaluation set ({epic, epic_random, epic_policy})."""
+        if checkpoint is None:
+            return {"epic": math.nan, "epic_random": math.nan, "epic_policy": math.nan}
+        es = self.eval_set(task)
+        model = self.pool.from_checkpoint(checkpoint, task)
+        if self._scorers is None:
+            self._scorers = sets.ScorerPool(self.size(task).scorer_batch)
+        return sets.epic_report(model, es, self._scorers.get(task, model))
+
+    def _parse_gt_policies(self, items: list[str]) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for item in items:
+            task, sep, path = item.partition("=")
+            if not sep:
+                tasks = self.args.tasks or []
+                if len(tasks) != 1:
+                    raise ValueError("--gt-policy PATH without TASK= needs exactly one --tasks entry")
+                task, path = tasks[0], item
+            if not Path(path).exists():
+                raise FileNotFoundError(f"--gt-policy {path}: no such file or folder")
+            out[task] = path
+        return out
+
+    # -- result files ----------------------------------------------------------------------------------------
+    def write(self, payload: dict, figure: Any, table: str, seeds: list[int]) -> dict[str, Path]:
+        """NAME.json (every number + provenance), NAME.png, NAME.md (table + provenance), all atomic."""
+        prov = results.provenance(self.device, seeds, self.started, self.args.prog, self.args.argv)
+        eval_sets = {t: {"path": es.path, "states": len(es), "gt_policy": es.meta.get("gt_policy"),
+                         "config": es.meta.get("config")} for t, es in self._eval_sets.items()}
+        full = {"experiment": self.name, "size": self.size_name, "reward_model": self.vlm, **prov,
+                "tasks_left_out": self.tasks_left_out, "eval_sets": eval_sets, **payload}
+        paths = {
+            "json": results.write_json(self.out_dir / f"{self.name}.json", full),
+            "png": results.write_png(self.out_dir / f"{self.name}.png", figure),
+            "md": results.write_text(self.out_dir / f"{self.name}.md",
+                                     f"# {self.name}\n\n{table}\n{results.provenance_markdown(prov)}"),
+        }
+        for path in paths.values():
+            print(f"wrote {path}", flush=True)
+        return paths
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Numbers from runs
+# ----------------------------------------------------------------------------------------------------------------
+CURVE_KEYS = ("iteration", "env_steps", "gt_reward", "gt_return", "vlm_reward", "epic", "queries", "aux_loss")
+
+
+def curve(result: runs.RunResult) -> dict[str, list[float]]:
+    """The run's per-iteration figures (progress.csv columns that exist)."""
+    rows = result.rows
+    return {k: [r.get(k, math.nan) for r in rows] for k in CURVE_KEYS if rows and k in rows[0]}
+
+
+def tail_mean(values: list[float], fraction: float = 0.1) -> float:
+    """Mean of the finite values among the last ``fraction`` of ``values`` (at least one value)."""
+    if not values:
+        return math.nan
+    k = max(1, math.ceil(len(values) * fraction))
+    tail = [v for v in values[-k:] if math.isfinite(v)]
+    return sum(tail) / len(tail) if tail else math.nan
+
+
+def final(result: runs.RunResult) -> dict[str, float]:
+    """End-of-training performance: mean ground-truth reward per step over the last 10 % of iterations, and
+    the mean episode return over the last 25 % (NaN when no episode ended there)."""
+    c = curve(result)
+    return {"final_gt_reward": tail_mean(c.get("gt_reward", [])),
+            "final_gt_return": tail_mean(c.get("gt_return", []), 0.25)}
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation of the finite values (std 0 for one value, NaN for none)."""
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return math.nan, math.nan
+    m = sum(v) / len(v)
+    if len(v) < 2:
+        return m, 0.0
+    return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
+
+
+def pm(values: list[float], digits: int = 4) -> str:
+    """'mean ± std' for a table cell ('-' when there is no finite value)."""
+    m, s = mean_std(values)
+    if not math.isfinite(m):
+        return "-"
+    return f"{m:.{digits}g}" if len(values) < 2 else f"{m:.{digits}g} ± {s:.2g}"
+
+
+def run_record(spec: RunSpec, result: runs.RunResult, **extra: Any) -> dict:
+    """Everything the JSON keeps about one run."""
+    return {"name": spec.name, "task": spec.task, "method": spec.method, "seed": spec.seed, "tag": spec.tag,
+            "fields": spec.fields, "run_dir": result.run_dir, "wall_s": result.wall_s, "reused": result.reused,
+            **final(result), **extra, "curve": curve(result)}
+
+
+def plot_curves(ax: Any, groups: dict[str, list[runs.RunResult]], key: str = "gt_reward", title: str = "") -> None:
+    """Mean over seeds of ``key`` against env steps, with a ±1 std band, one line per group."""
+    for label, members in groups.items():
+        curves = [curve(r) for r in members if r.rows]
+        if not curves:
+            continue
+        n = min(len(c["env_steps"]) for c in curves)
+        x = curves[0]["env_steps"][:n]
+        stats = [mean_std([c[key][i] for c in curves]) for i in range(n)]
+        m = [s[0] for s in stats]
+        s = [s[1] if math.isfinite(s[1]) else 0.0 for s in stats]
+        (line,) = ax.plot(x, m, label=label, marker="o" if n < 8 else None, markersize=3)
+        if len(curves) > 1:
+            ax.fill_between(x, [a - b for a, b in zip(m, s)], [a + b for a, b in zip(m, s)], alpha=0.2,
+                            color=line.get_color())
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("ground-truth reward per step" if key == "gt_reward" else key)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def saft_method(task: str) -> str:
+    """The task's SAFT variant in the paper: CAL where it has positives, else RLR (MountainCar)."""
+    from saft_warp import envs
+
+    return "saft-cal" if envs.task_config(task).positives else "saft-rlr"

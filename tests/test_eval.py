@@ -1,0 +1,322 @@
+"""Evaluation on the CPU: EPIC against the Pearson-distance formula written here, the evaluation set against the
+tasks' ground-truth formulas and against frames rendered live, the gt-policy loader against its checkpoint,
+the Reach landscape against the Reach reward formula, and the ``python -m saft_warp.eval`` command line."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from saft_warp import envs, train
+from saft_warp.eval import __main__ as eval_cli
+from saft_warp.eval import epic_distance, landscape, pearson, runs, sets
+
+DEVICE = "cpu"
+# The main job at its smallest (as in test_train): seconds per run.
+TINY_RUN = dict(vlm="tiny-random", device=DEVICE, num_envs=4, rollout_steps=4, pretrain_updates=2, pretrain_batch=4,
+                epic_interval=0, cal_samples=4, hidden="16,16", quiet=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # Tiny tensors on a shared CPU: one thread avoids contention that makes each op milliseconds long.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory) -> Path:
+    """Cache and helper runs shared by the tests of this module (and test_experiments' in the same session)."""
+    path = tmp_path_factory.getbasetemp() / "saft-eval-shared"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def gt_checkpoint(shared) -> Path:
+    cfg = train.TrainConfig(task="cartpole", method="gt", iterations=2, log_dir=str(shared / "runs"), run_name="gt",
+                            save_interval=2, **TINY_RUN)
+    return runs.run_training(cfg).final_checkpoint
+
+
+@pytest.fixture(scope="module")
+def saft_run(shared) -> runs.RunResult:
+    cfg = train.TrainConfig(task="cartpole", method="saft-cal", iterations=2, log_dir=str(shared / "runs"),
+                            run_name="saft", save_interval=2, **TINY_RUN)
+    return runs.run_training(cfg, keep_pretrained=True)
+
+
+def tiny_set(shared: Path, gt_checkpoint: Path, **kw) -> sets.EvalSet:
+    cfg = sets.EvalSetConfig(**{"task": "cartpole", "random_states": 12, "policy_states": 12, "num_envs": 4,
+                                "horizon": 8, "device": DEVICE, "cache_dir": str(shared / "cache"), **kw})
+    return sets.load_or_build(cfg, gt_policy=gt_checkpoint)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# EPIC = Pearson distance sqrt((1 - rho) / 2)
+# ------------------------------------------------------------------------------------------------------------------
+def pearson_distance(a: np.ndarray, b: np.ndarray) -> float:
+    rho = np.corrcoef(a, b)[0, 1]
+    return math.sqrt((1.0 - rho) / 2.0)
+
+
+def test_epic_of_identical_rewards_is_zero():
+    r = torch.randn(500, generator=torch.Generator().manual_seed(0))
+    assert float(epic_distance(r, r.clone())) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_epic_is_invariant_to_positive_affine_maps():
+    # float64: the distance is a square root, so float32 rounding of 100 + 0.01 r would show as ~1e-4
+    r = torch.randn(500, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    assert float(epic_distance(r, 3.5 * r - 7.0)) == pytest.approx(0.0, abs=1e-6)
+    assert float(epic_distance(0.01 * r + 100.0, r)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_epic_of_independent_rewards_is_about_0_707():
+    g = torch.Generator().manual_seed(2)
+    a, b = torch.randn(40000, generator=g), torch.rand(40000, generator=g)
+    assert float(epic_distance(a, b)) == pytest.approx(math.sqrt(0.5), abs=0.01)
+
+
+def test_epic_of_negated_rewards_is_one():
+    r = torch.randn(500, generator=torch.Generator().manual_seed(3))
+    assert float(epic_distance(r, -r)) == pytest.approx(1.0, abs=1e-6)
+    assert float(epic_distance(r, -2.0 * r + 5.0)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_epic_equals_the_pearson_distance_formula_on_correlated_rewards():
+    rng = np.random.default_rng(4)
+    for mix in (0.1, 0.5, 0.9):
+        a = rng.normal(size=1000)
+        b = mix * a + (1 - mix) * rng.normal(size=1000)
+        got = float(epic_distance(torch.from_numpy(a).float(), torch.from_numpy(b).float()))
+        assert got == pytest.approx(pearson_distance(a, b), abs=1e-5)
+        assert float(pearson(torch.from_numpy(a), torch.from_numpy(b))) == pytest.approx(np.corrcoef(a, b)[0, 1])
+
+
+def test_epic_rejects_bad_input():
+    with pytest.raises(ValueError, match="different state sets"):
+        epic_distance(torch.zeros(4), torch.zeros(5))
+    with pytest.raises(ValueError, match="constant"):
+        epic_distance(torch.ones(4), torch.arange(4.0))
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The evaluation set
+# ------------------------------------------------------------------------------------------------------------------
+def test_eval_set_halves_and_cartpole_ground_truth(shared, gt_checkpoint):
+    es = tiny_set(shared, gt_checkpoint)
+    assert es.states.shape == (24, 4) and es.gt.shape == (24,)
+    assert int((es.source == sets.SOURCE_RANDOM).sum()) == 12 and int((es.source == sets.SOURCE_POLICY).sum()) == 12
+    # CartPole's ground truth is -omega_pole^2 of the state shown (state = x, theta, x_dot, theta_dot).
+    torch.testing.assert_close(es.gt, -es.states[:, 3] ** 2)
+    assert es.path is not None and es.path.is_file()
+
+
+def test_eval_set_is_cached_and_reused(shared, gt_checkpoint, monkeypatch):
+    first = tiny_set(shared, gt_checkpoint)
+    mtime = first.path.stat().st_mtime_ns
+
+    def no_collection(*a, **k):
+        raise AssertionError("a cached set was collected again")
+
+    monkeypatch.setattr(sets, "collect", no_collection)
+    second = tiny_set(shared, gt_checkpoint)
+    assert second.path == first.path and second.path.stat().st_mtime_ns == mtime
+    assert torch.equal(first.states, second.states) and torch.equal(first.gt, second.gt)
+    # Another seed or size is another file.
+    monkeypatch.undo()
+    other = tiny_set(shared, gt_checkpoint, seed=1)
+    assert other.path != first.path and not torch.equal(other.states, first.states)
+
+
+def test_mountaincar_set_ground_truth_is_position_minus_action_cost(shared):
+    cfg = sets.EvalSetConfig(task="mountaincar", random_states=20, policy_states=0, num_envs=4, horizon=10,
+                             device=DEVICE, cache_dir=str(shared / "cache"))
+    es = sets.load_or_build(cfg)
+    x = es.states[:, 0]
+    # (x + 0.3) - 0.1 a^2 with |a| <= 1: between x + 0.2 and x + 0.3.
+    assert bool((es.gt <= x + 0.3 + 1e-6).all()) and bool((es.gt >= x + 0.2 - 1e-6).all())
+
+
+def test_reach_set_ground_truth_is_the_reward_of_the_state_shown(shared):
+    cfg = sets.EvalSetConfig(task="reach", random_states=8, policy_states=0, num_envs=4, horizon=4, device=DEVICE,
+                             cache_dir=str(shared / "cache"))
+    es = sets.load_or_build(cfg)
+    scorer = sets.StateScorer("reach", (16, 16), (0.5,) * 3, (0.5,) * 3, DEVICE, batch=8)
+    # Reach recomputes -0.2 d + 0.1 (1 - tanh(d / 0.1)) when a state is set: it must be what the rollout logged.
+    torch.testing.assert_close(scorer.gt_after_set(es.states), es.gt, atol=1e-5, rtol=0)
+
+
+def test_consistent_mask_leaves_out_resets_and_goal_resamples():
+    class Fake:
+        class cfg:
+            goal_resample_steps = 3
+        episode_length_buf = torch.tensor([0, 1, 3, 4, 6])
+
+    dones = torch.tensor([1, 0, 0, 0, 0])
+    assert sets.consistent_mask(Fake, dones).tolist() == [False, True, False, True, False]
+    Fake.cfg.goal_resample_steps = None  # tasks without goals: only the resets go
+    assert sets.consistent_mask(Fake, dones).tolist() == [False, True, True, True, True]
+
+
+def test_rerendered_frames_equal_the_frames_seen_in_the_rollout():
+    env = envs.make("cartpole", 4, device=DEVICE, seed=5, image_size=(32, 32))
+    g = torch.Generator().manual_seed(5)
+    live, states = [], []
+    for _ in range(3):
+        env.step(torch.rand((4, 1), generator=g) * 2 - 1)
+        live.append(env.render().rgb.clone())
+        states.append(env.state_vector().clone())
+    scorer = sets.StateScorer("cartpole", (32, 32), (0.5,) * 3, (0.5,) * 3, DEVICE, batch=5)  # 12 states, 3 batches
+    frames = scorer.frames(torch.cat(states))
+    assert torch.equal(frames, torch.cat(live))
+
+
+def test_epic_report_scores_rerendered_frames(shared, gt_checkpoint):
+    es = tiny_set(shared, gt_checkpoint)
+    model = runs.RewardModelPool(DEVICE).get("cartpole", "tiny-random")
+    scorer = sets.StateScorer.for_model("cartpole", model, batch=7)
+    report = sets.epic_report(model, es, scorer)
+    # The same numbers by hand: render each state alone, score, EPIC by the formula.
+    env = envs.make("cartpole", 1, device=DEVICE, image_size=model.image_size, normalization=(model.mean, model.std))
+    by_hand = []
+    for s in es.states:
+        env.set_state(s.unsqueeze(0))
+        by_hand.append(float(model.reward(env.render().pixels)[0]))
+    r = np.array(by_hand)
+    assert report["epic"] == pytest.approx(pearson_distance(r, es.gt.numpy()), abs=1e-4)
+    half = (es.source == sets.SOURCE_POLICY).numpy()
+    assert report["epic_policy"] == pytest.approx(pearson_distance(r[half], es.gt.numpy()[half]), abs=1e-4)
+    assert report["states"] == 24
+
+
+def test_gt_policy_is_the_checkpoints_actor(gt_checkpoint, saft_run):
+    env = envs.make("cartpole", 3, device=DEVICE, image_size=(8, 8))
+    policy = sets.load_gt_policy(gt_checkpoint, env, "cartpole")
+    saved = torch.load(gt_checkpoint, weights_only=False)["ppo"]["actor_state_dict"]
+    mine = policy.state_dict()
+    assert set(saved) == set(mine) and all(torch.equal(saved[k], mine[k]) for k in saved)
+    with pytest.raises(ValueError, match="not gt"):
+        sets.load_gt_policy(saft_run.final_checkpoint, env, "cartpole")
+    with pytest.raises(ValueError, match="trained on cartpole, not mountaincar"):
+        sets.load_gt_policy(gt_checkpoint, envs.make("mountaincar", 2, device=DEVICE, image_size=(8, 8)),
+                            "mountaincar")
+
+
+def test_keep_pretrained_run_holds_the_model_before_and_after_saft(saft_run):
+    assert saft_run.pretrained_checkpoint.name == "checkpoint_0.pt"
+    assert saft_run.final_checkpoint.name == "checkpoint_2.pt"
+    before = torch.load(saft_run.pretrained_checkpoint, weights_only=False)["reward_model"]["adapter"]
+    after = torch.load(saft_run.final_checkpoint, weights_only=False)["reward_model"]["adapter"]
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # SAFT updated the adapters
+    assert [int(r["iteration"]) for r in saft_run.rows] == [0, 1]
+    again = runs.run_training(train.TrainConfig(**{**TINY_RUN, "task": "cartpole", "method": "saft-cal",
+                                                   "iterations": 2, "log_dir": str(saft_run.run_dir.parent),
+                                                   "run_name": "saft", "save_interval": 2}), keep_pretrained=True)
+    assert again.reused and again.final_checkpoint == saft_run.final_checkpoint
+
+
+def test_repose_set_is_a_clear_error_until_its_scene_exists(shared):
+    if "repose" in envs.tasks():
+        pytest.skip("the repose env is registered: its rotation set is tested with it")
+    with pytest.raises(ValueError, match="repose"):
+        sets.load_or_build(sets.EvalSetConfig(task="repose", cache_dir=str(shared / "cache")))
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The Reach landscape
+# ------------------------------------------------------------------------------------------------------------------
+def test_landscape_grid_places_the_goal_and_matches_the_reach_reward():
+    model = runs.RewardModelPool(DEVICE).get("reach", "tiny-random")
+    scorer = sets.StateScorer.for_model("reach", model, batch=13)
+    cfg = landscape.LandscapeConfig(grid=5, extent=0.2)
+    states, offsets = landscape.grid_states(scorer, cfg)
+    gt = scorer.gt_after_set(states)
+    d = offsets.norm(dim=1)
+    torch.testing.assert_close(gt, -0.2 * d + 0.1 * (1 - torch.tanh(d / 0.1)), atol=1e-5, rtol=0)
+    # The end effector really sits at +offset from the goal.
+    scorer._set(states[:13])
+    ee = scorer.env.ee_position()[:13, :2].cpu()
+    goal = scorer.env.goal_position()[:13, :2].cpu()
+    torch.testing.assert_close(ee - goal, offsets[:13], atol=1e-5, rtol=0)
+    result = landscape.landscape({"base": lambda: model}, scorer, cfg)
+    assert result["gt"].shape == (5, 5) and result["base"].shape == (5, 5)
+    assert float(result["gt"][2, 2]) == pytest.approx(0.1, abs=1e-5)  # the centre: on the goal
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The command line
+# ------------------------------------------------------------------------------------------------------------------
+def test_cli_epic_writes_json_and_reuses_the_cached_set(shared, gt_checkpoint, saft_run, tmp_path, capsys):
+    tiny_set(shared, gt_checkpoint)  # the set the command below asks for (same key)
+    argv = ["epic", "--task", "cartpole", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path), "--cache-dir",
+            str(shared / "cache"), "--gt-policy", str(gt_checkpoint), "--random-states", "12", "--policy-states",
+            "12", "--num-envs", "4", "--horizon", "8"]
+    assert eval_cli.main(argv) == 0
+    base = json.loads((tmp_path / "eval" / "epic_cartpole.json").read_text())
+    assert 0.0 <= base["epic"] <= 1.0 and base["states"] == 24 and base["gpu"] == "cpu"
+    assert base["command"].startswith("python -m saft_warp.eval epic")
+    assert "(cached" in capsys.readouterr().out
+    assert eval_cli.main(argv + ["--adapter", str(saft_run.run_dir), "--name", "after"]) == 0
+    after = json.loads((tmp_path / "eval" / "after.json").read_text())
+    assert after["adapter"] == str(saft_run.run_dir) and 0.0 <= after["epic"] <= 1.0
+
+
+def test_cli_epic_takes_a_saved_adapter_folder(shared, gt_checkpoint, saft_run, tmp_path):
+    model = runs.RewardModelPool(DEVICE).from_checkpoint(saft_run.run_dir)
+    model.save_adapter(tmp_path / "adapter")
+    argv = ["epic", "--task", "cartpole", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path), "--cache-dir",
+            str(shared / "cache"), "--gt-policy", str(gt_checkpoint), "--random-states", "12", "--policy-states",
+            "12", "--num-envs", "4", "--horizon", "8"]
+    assert eval_cli.main(argv + ["--adapter", str(tmp_path / "adapter"), "--name", "folder"]) == 0
+    assert eval_cli.main(argv + ["--adapter", str(saft_run.run_dir), "--name", "run"]) == 0
+    folder = json.loads((tmp_path / "eval" / "folder.json").read_text())
+    run = json.loads((tmp_path / "eval" / "run.json").read_text())
+    assert folder["epic"] == pytest.approx(run["epic"], abs=1e-6)  # the same adapters, two ways to pass them
+
+
+def test_cli_landscape_writes_the_figure(shared, saft_run, tmp_path):
+    import imageio.v2 as imageio
+
+    argv = ["landscape", "--task", "reach", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path), "--cache-dir",
+            str(shared / "cache"), "--grid", "5"]
+    assert eval_cli.main(argv) == 0
+    image = imageio.imread(tmp_path / "landscape" / "landscape_reach.png")
+    assert image.ndim == 3 and image.shape[1] > image.shape[0] > 100  # three panels side by side
+    data = json.loads((tmp_path / "landscape" / "landscape_reach.json").read_text())
+    assert np.asarray(data["gt"]).shape == (5, 5)
+    assert set(data["rewards"]) == {"before", "after"} and data["before"].endswith("checkpoint_0.pt")
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["epic", "--task", "pendulum"], "invalid choice: 'pendulum'"),
+    (["epic", "--task", "cartpole", "--adapter", "/nonexistent/adapter"], "no such file"),
+    (["epic", "--task", "cartpole", "--random-states", "-1"], "--random-states must be >= 0"),
+    (["epic", "--task", "cartpole", "--device", "tpu"], "--device must be"),
+    (["landscape", "--task", "cartpole"], "reach only"),
+    (["epic"], "--task"),
+])
+def test_cli_misuse_is_one_line_with_status_2(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_cli_errors_found_while_running_are_one_line_too(shared, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main(["epic", "--task", "cartpole", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path),
+                       "--vlm", "no-such-backbone", "--policy-states", "0", "--random-states", "8",
+                       "--cache-dir", str(shared / "cache")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no-such-backbone" in err[0]

@@ -1,0 +1,157 @@
+"""The experiments' smoke runs (``--quick --device cpu --tiny``): every experiment drives the main job and writes
+its JSON, PNG and markdown table; the numbers in the JSON are the runs' own progress.csv figures (read here
+with the csv module); the PbRL matching rule on curves written here; reuse of finished runs; misuse."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import imageio.v2 as imageio
+import pytest
+import torch
+
+from saft_warp import experiments
+from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # Tiny tensors on a shared CPU: one thread avoids contention that makes each op milliseconds long.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("experiments")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    # Evaluation sets and gt policies, shared by every experiment here (and test_eval's, in one session).
+    path = tmp_path_factory.getbasetemp() / "saft-eval-shared" / "cache"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def smoke(name: str, out: Path, cache: Path, *extra: str) -> dict:
+    argv = [name, "--quick", "--device", "cpu", "--tiny", "--out-dir", str(out), "--cache-dir", str(cache), *extra]
+    assert experiments.main(argv) == 0
+    return json.loads((out / name / f"{name}.json").read_text())
+
+
+def progress_gt_rewards(run_dir: str) -> list[float]:
+    with (Path(run_dir) / "progress.csv").open() as f:
+        return [float(r["gt_reward"]) for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_smoke_run_writes_json_png_and_markdown(name, out, cache):
+    data = smoke(name, out, cache)
+    folder = out / name
+    # Provenance: the command, seeds, GPU ("cpu" here), wall clock.
+    assert data["command"].startswith(f"python -m saft_warp.experiments {name} --quick")
+    assert data["seeds"] == [0] and data["gpu"] == "cpu" and data["wall_clock_s"] > 0 and data["size"] == "tiny"
+    assert data["table"]["rows"] and data["runs"]
+    # Every run's final figure is the mean of its last 10 % of iterations (3 iterations: the last one).
+    for run in data["runs"]:
+        assert Path(run["run_dir"]).parent == folder / "runs"
+        rewards = progress_gt_rewards(run["run_dir"])
+        assert len(rewards) == 3
+        assert run["final_gt_reward"] == pytest.approx(rewards[-1])
+        assert run["curve"]["gt_reward"] == pytest.approx(rewards)
+        for key in ("epic_before", "epic_after"):
+            if key in run:
+                assert 0.0 <= run[key]["epic"] <= 1.0
+    image = imageio.imread(folder / f"{name}.png")
+    assert image.ndim == 3 and min(image.shape[:2]) > 100
+    text = (folder / f"{name}.md").read_text()
+    assert text.startswith(f"# {name}") and "|---|" in text and "GPU: cpu" in text
+    assert not list(folder.glob("*.tmp")) and not list(folder.glob(".*.tmp"))
+
+
+def test_epic_table_has_before_and_after_for_each_seed(out, cache):
+    data = smoke("epic", out, cache, "--seeds", "0,1")  # tiny-random's weights differ per seed too
+    assert [r["seed"] for r in data["runs"]] == [0, 1]
+    for run in data["runs"]:
+        assert run["method"] == "saft-cal" and run["epic_before"]["states"] == 16
+        assert set(run["epic_after"]) == {"epic", "epic_random", "epic_policy", "states"}
+    assert data["table"]["header"][2:4] == ["EPIC before", "EPIC after"]
+    assert "±" in data["table"]["rows"][0][3]  # mean ± std over the two seeds
+
+
+def test_a_given_gt_policy_makes_the_policy_half(out, cache, tmp_path):
+    from saft_warp import train
+    from saft_warp.eval import runs
+
+    cfg = train.TrainConfig(task="cartpole", method="gt", iterations=1, vlm="tiny-random", device="cpu", num_envs=4,
+                            rollout_steps=4, hidden="16,16", epic_interval=0, log_dir=str(tmp_path), run_name="gt",
+                            save_interval=1, quiet=True)
+    checkpoint = runs.run_training(cfg).final_checkpoint
+    data = smoke("epic", tmp_path / "out", cache, "--gt-policy", f"cartpole={checkpoint}")
+    assert data["eval_sets"]["cartpole"]["gt_policy"] == str(checkpoint)
+    assert data["eval_sets"]["cartpole"]["states"] == 16
+
+
+def test_backbones_record_the_ones_not_run_and_why(out, cache):
+    data = smoke("backbones", out, cache)
+    assert data["backbones_run"] == ["tiny-random"]
+    for name in PAPER_BACKBONES:
+        assert "not run with --tiny" in data["unavailable"][name]
+    methods = sorted({r["method"] for r in data["runs"]})
+    assert methods == ["base", "gbr", "saft-cal", "saft-rlr"]
+
+
+def test_window_sweep_fits_the_rollout_and_strength_sweeps_budgets(out, cache):
+    window = smoke("window", out, cache)
+    assert window["values"]["cartpole"] == [4, 2]  # the paper's 32..2 scaled to the tiny 4-step rollout
+    strength = smoke("strength", out, cache, "--budgets", "0,2")
+    assert strength["budgets"]["cartpole"] == [0, 2]
+    assert [row[1] for row in strength["table"]["rows"]] == [0, 2]
+
+
+def test_finished_runs_are_reused(out, cache, capsys):
+    smoke("averaging", out, cache)
+    capsys.readouterr()
+    smoke("averaging", out, cache)
+    text = capsys.readouterr().out
+    assert text.count("reusing") == 3  # base, averaging, saft-cal
+
+
+def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
+    curve = {"gt_reward": [-1.0, -5.0, -4.0, -2.0, -1.5, -1.0, -0.5, -0.8, -0.7, -0.6],
+             "queries": [10.0 * (i + 1) for i in range(10)]}
+    # Window 1 (10 % of 10 iterations): above -1.6 from iteration 4 on (the high start does not count).
+    match = queries_to_match(curve, -1.6)
+    assert match["matched"] and match["iteration"] == 4 and match["queries"] == 50.0
+    assert not queries_to_match(curve, -0.55)["matched"]  # ends below the target
+    wide = queries_to_match(curve, -1.6, fraction=0.3)  # trailing mean of 3
+    smoothed = [sum(curve["gt_reward"][max(0, i - 2):i + 1]) / len(curve["gt_reward"][max(0, i - 2):i + 1])
+                for i in range(10)]
+    first = next(i for i in range(2, 10) if all(v >= -1.6 for v in smoothed[i:]))
+    assert wide["iteration"] == first and wide["smoothed"] == pytest.approx(smoothed)
+    assert not queries_to_match(curve, math.nan)["matched"]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["nonsense"], "invalid choice: 'nonsense'"),
+    (["policy", "--iterations", "0"], "--iterations must be >= 1"),
+    (["beta", "--betas", "0.5,2"], "--betas must lie in [0, 1]"),
+    (["policy", "--seeds", "a,b"], "comma-separated integers"),
+    (["policy", "--tiny", "--device", "cpu", "--tasks", "pendulum"], "unknown or unavailable task"),
+    (["window", "--tiny", "--device", "cpu", "--windows", "100"], "an RLR window must lie in [2, 4]"),
+    (["policy", "--device", "cuda:0"], "CUDA is not available"),
+    (["epic", "--tiny", "--device", "cpu", "--gt-policy", "/nonexistent.pt"], "needs exactly one --tasks"),
+    (["epic", "--tiny", "--device", "cpu", "--gt-policy", "cartpole=/nonexistent.pt"], "no such file"),
+])
+def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        experiments.main([*argv, "--out-dir", str(out)] if argv[0] != "nonsense" else argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
