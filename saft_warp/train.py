@@ -443,9 +443,11 @@ def split_vlm_name(name: str) -> tuple[str, str | None]:
 
 
 def default_vlm(cfg: TrainConfig) -> str:
-    """'auto': LAION ViT-B-16 if its weights are on disk (or --vlm-checkpoint is given)."""
+    """'auto': LAION ViT-B-16 if its weights are on disk (or --vlm-checkpoint is given), else the embedded
+    saft-tiny model that ships in assets/vlm/."""
     if cfg.vlm != "auto":
         return cfg.vlm
+    from saft_warp.vlm import tiny
     from saft_warp.vlm.backbones import cached_weights_file
 
     arch, tag = "ViT-B-16", "laion2b_s34b_b88k"
@@ -454,9 +456,11 @@ def default_vlm(cfg: TrainConfig) -> str:
     found, looked = cached_weights_file(arch, tag)
     if found:
         return f"{arch}:{tag}"
+    if tiny.weights_available():
+        return tiny.SAFT_TINY
     raise ValueError(
-        f"no reward model on disk: the {arch} {tag} weights are not cached (looked in {', '.join(looked)}); "
-        "pass --vlm NAME --vlm-checkpoint FILE, or --vlm tiny-random for a smoke run"
+        f"no reward model on disk: the {arch} {tag} weights are not cached (looked in {', '.join(looked)}) and "
+        f"the embedded model ({tiny.default_weights_file()}) is missing; pass --vlm NAME --vlm-checkpoint FILE"
     )
 
 

@@ -194,3 +194,12 @@ def test_help_explains_every_flag(capsys):
     for flag in ("--task", "--method", "--vlm", "--vlm-checkpoint", "--pretrain-updates", "--iterations", "--seed",
                  "--device", "--log-dir", "--resume", "--video"):
         assert flag in text
+
+
+def test_default_reward_model_is_the_embedded_one_without_laion_weights(tmp_path, capsys, monkeypatch):
+    from saft_warp.vlm import backbones
+
+    monkeypatch.setattr(backbones, "cached_weights_file", lambda arch, tag, cache_dir=None: (None, ["nowhere"]))
+    argv = [a for a in SMALL if a != "tiny-random" and a != "--vlm"]
+    assert train.main([*argv, "--log-dir", str(tmp_path), "--method", "base", "--iterations", "1"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == "reward model: saft-tiny"
