@@ -315,6 +315,11 @@ def load_backbone(
         tokenizer = open_clip.get_tokenizer("ViT-B-16", context_length=cfg["text_cfg"]["context_length"])
         return _finish(model, tokenizer, f"{TINY_RANDOM}@seed{seed}", TINY_RANDOM, RANDOM_WEIGHTS)
 
+    if name == "saft-tiny":  # the project's own small CLIP, trained on its renders (saft_warp/vlm/tiny.py)
+        from .tiny import load_tiny
+
+        return load_tiny(checkpoint=checkpoint, pretrained=pretrained)
+
     if name.startswith("hf-hub:"):
         return _load_hub(name, cache_dir, download)
 
