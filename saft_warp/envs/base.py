@@ -12,6 +12,7 @@ because rsl-rl keeps the observation of step t until it records the transition a
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import enum
 import math
@@ -144,19 +145,19 @@ class WarpVecEnv(VecEnv):
     # ------------------------------------------------------------------------------------------------------------
     # Task hooks
     # ------------------------------------------------------------------------------------------------------------
+    @abc.abstractmethod
     def _build(self) -> None:
         """Create ``self.model`` and ``self.state`` (Newton) and the task's buffers (under the env's device)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _launch(self, mode: Mode, obs: wp.array) -> None:
         """Plan the device work of ``mode`` (for STEP: actions to physics to reward, resets, observation into obs).
 
         Must be capturable: Warp launches and copies only, no host sync, no allocation."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _write_state(self, state: torch.Tensor) -> None:
         """Write a (num_envs, state_dim) state into the simulation (torch ops on views)."""
-        raise NotImplementedError
 
     def state_vector(self) -> torch.Tensor:
         """The current state of each world, (num_envs, state_dim): the space RLR measures distances in.
@@ -164,9 +165,9 @@ class WarpVecEnv(VecEnv):
         A view (copy it to keep it); by default the current observation, valid until the step after next."""
         return self._obs_dicts[self._current]["policy"]
 
+    @abc.abstractmethod
     def _cameras(self) -> dict[str, Any]:
         """The task's named views as :class:`saft_warp.render.Camera`; the first is the default."""
-        raise NotImplementedError
 
     def _props(self) -> list[Any]:
         """Static scenery the renderer draws besides the Newton shapes (:class:`saft_warp.render.Prop`)."""
