@@ -74,6 +74,8 @@ class SaftConfig:
     """(R_min, R_max) of the ground truth, for ``pretrain`` (the task's ``reward_range``)."""
     bt_temperature: float = 1.0
     """Bradley-Terry temperature of ``pbrl``."""
+    distributed: bool = False
+    """Average the adapters' gradients over the ranks of an initialised process group before each step."""
 
     def __post_init__(self):
         if isinstance(self.positives, str):
@@ -219,6 +221,11 @@ class SaftUpdater:
         """
         self.optimizer.zero_grad(set_to_none=True)
         stats = self.backward(sample)
+        if self.cfg.distributed:
+            from saft_warp import distributed
+
+            # Same averaged gradient and same Adam state on every rank: the adapters stay bit-identical.
+            distributed.average_gradients(self.reward_model.trainable_parameters())
         self.optimizer.step()
         self.updates += 1
         stats["updates"] = self.updates

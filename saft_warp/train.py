@@ -1,6 +1,7 @@
 """The main job: PPO (rsl-rl) on a vision-language-model reward that SAFT fine-tunes online.
 
     python -m saft_warp.train --task cartpole --num-envs 1024 --method saft-cal
+    torchrun --nproc_per_node=2 -m saft_warp.train --distributed ...   # one run over 2 GPUs (saft_warp.distributed)
 
 Read top to bottom: the configuration (one dataclass, one flag per field), the environment wrapper that puts
 the VLM reward into rsl-rl's loop and keeps SAFT's rollout sample, the run itself (pretraining to an operating
@@ -91,6 +92,8 @@ class TrainConfig:
     video_worlds: int = _arg(4, "worlds in the video")
     video_steps: int = _arg(120, "steps in the video")
     quiet: bool = _arg(False, "no progress bar")
+    distributed: bool = _arg(False, "one run over the processes torchrun starts (gloo on the CPU, NCCL on CUDA): "
+                             "--num-envs is the total, split evenly over the ranks; rank 0 alone writes files")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -238,6 +241,22 @@ class RunningStats:
             value = torch.as_tensor(value, device=self.sum_gt.device).to(torch.float64).mean()
             self.logs[key] = self.logs.get(key, 0.0) + value
         self.log_steps += 1
+
+    def all_reduce(self) -> None:
+        """Sum the per-iteration figures over the ranks of a distributed run (every rank must call it)."""
+        import torch.distributed as dist
+
+        world = dist.get_world_size()
+        keys = sorted(self.logs)
+        device = self.sum_gt.device
+        flat = torch.stack([self.done_gt, self.done_vlm, self.done_count, self.sum_gt, self.sum_vlm,
+                            torch.tensor(float(self.steps), dtype=torch.float64, device=device),
+                            *[torch.as_tensor(self.logs[k], dtype=torch.float64, device=device) / world for k in keys]])
+        dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+        for target, value in zip((self.done_gt, self.done_vlm, self.done_count, self.sum_gt, self.sum_vlm), flat):
+            target.copy_(value)
+        self.steps = int(round(float(flat[5])))
+        self.logs = {k: flat[6 + i] for i, k in enumerate(keys)}
 
     def read(self) -> dict[str, float]:
         """The iteration's figures (one host sync), then reset the per-iteration sums."""
@@ -408,6 +427,30 @@ class CsvLog:
         self._rewrite()
 
 
+class NoLog:
+    """What ranks other than 0 of a distributed run log to: nothing (no writes to the run folder)."""
+
+    def append(self, row: dict) -> None:
+        pass
+
+    def add_scalar(self, *args: Any, **kw: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def to_cpu(obj: Any) -> Any:
+    """A copy of a nested state (dicts, lists, tuples of tensors) with every tensor on the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # The run
 # ----------------------------------------------------------------------------------------------------------------
@@ -468,9 +511,13 @@ class Trainer:
     """Builds the pieces of one run and drives it; ``run()`` returns the last iteration's figures."""
 
     def __init__(self, cfg: TrainConfig) -> None:
-        from saft_warp import envs
+        from saft_warp import distributed, envs
 
-        self.device = resolve_device(cfg.device)
+        self.rank = distributed.SINGLE
+        if cfg.distributed:
+            self.rank, self.device = distributed.init(cfg.device)
+        else:
+            self.device = resolve_device(cfg.device)
         self.resume_state = None
         if cfg.resume is not None:
             ckpt_path = find_checkpoint(cfg.resume)
@@ -478,19 +525,29 @@ class Trainer:
             saved = TrainConfig(**self.resume_state["config"])
             # A resumed run is the saved run: only the length, the device and the progress bar may change.
             cfg = dataclasses.replace(saved, iterations=cfg.iterations, device=cfg.device, quiet=cfg.quiet,
-                                      resume=str(ckpt_path))
+                                      resume=str(ckpt_path), distributed=cfg.distributed)
             self.run_dir = ckpt_path.parent
+            saved_ranks = len(self.resume_state.get("ranks", [None]))
+            if saved_ranks != self.rank.world_size:
+                raise ValueError(f"--resume {ckpt_path}: the run had {saved_ranks} rank(s), this one has "
+                                 f"{self.rank.world_size}; resume with the same number of processes")
         task_cfg = envs.task_config(cfg.task)
         self.cfg = cfg = task_defaults(cfg, task_cfg)
         if self.resume_state is None:
             name = cfg.run_name or f"{cfg.task}_{cfg.method}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
             self.run_dir = Path(cfg.log_dir) / name
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-        seed_everything(cfg.seed)
+            if self.rank.is_main:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+        # Each rank its own worlds and streams (seed + rank); the reward model and its LoRA init use the seed
+        # itself on every rank. One rank: all as before.
+        self.num_local_envs = distributed.local_share(cfg.num_envs, self.rank)
+        self.rank_seed = cfg.seed + self.rank.rank
+        seed_everything(self.rank_seed)
 
         # The reward model first: the renderer renders at its input size, normalised with its mean/std.
         self.vlm_name = None if cfg.method == "gt" else default_vlm(cfg)
-        print(f"reward model: {self.vlm_name or 'none (the ground truth is the reward)'}", flush=True)
+        if self.rank.is_main:
+            print(f"reward model: {self.vlm_name or 'none (the ground truth is the reward)'}", flush=True)
         self.reward_model = None
         image_size = (64, 64)
         if self.vlm_name is not None:
@@ -504,9 +561,13 @@ class Trainer:
             )
             for group in self.reward_model.optimizer().param_groups:
                 group["lr"] = cfg.lr
+            if self.rank.world_size > 1:  # identical on every rank from the start (rank 0's)
+                distributed.broadcast_tensors(self.reward_model.trainable_parameters())
+                self.reward_model.mark_adapters_changed()
             image_size = tuple(self.reward_model.image_size)
         normalization = (self.reward_model.mean, self.reward_model.std) if self.reward_model is not None else None
-        self.env = envs.make(cfg.task, cfg.num_envs, device=self.device, seed=cfg.seed, image_size=image_size,
+        self.env = envs.make(cfg.task, self.num_local_envs, device=self.device, seed=self.rank_seed,
+                             image_size=image_size,
                              normalization=normalization)
         self.task_cfg = self.env.cfg
 
@@ -528,8 +589,9 @@ class Trainer:
                 pbrl_pairs=cfg.pbrl_pairs if m == "pbrl" else 0,
             )
             pix = self.env.render().pixels
-            self.sampler = RolloutSampler(scfg, cfg.num_envs, tuple(pix.shape[1:]), self.env.state_vector().shape[1],
-                                          pix.dtype, self.device, seed=cfg.seed + 1)
+            self.sampler = RolloutSampler(scfg, self.num_local_envs, tuple(pix.shape[1:]),
+                                          self.env.state_vector().shape[1], pix.dtype, self.device,
+                                          seed=self.rank_seed + 1)
             self.updater = SaftUpdater(self.reward_model, m, self.updater_config())
         positives = None
         if m == "averaging":
@@ -540,10 +602,13 @@ class Trainer:
 
         from rsl_rl.runners import OnPolicyRunner
 
+        # Distributed: rsl-rl's multi-GPU PPO on our process group (any backend).
+        runner_class = distributed.DistributedRunner if cfg.distributed else OnPolicyRunner
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints both networks whole; one line will do
-            self.runner = OnPolicyRunner(self.wrapped, ppo_config(cfg), log_dir=None, device=self.device)
-        print(f"policy: rsl-rl PPO, actor and critic MLP {cfg.hidden}, {self.env.num_obs} observations, "
-              f"{self.env.num_actions} actions", flush=True)
+            self.runner = runner_class(self.wrapped, ppo_config(cfg), log_dir=None, device=self.device)
+        if self.rank.is_main:
+            print(f"policy: rsl-rl PPO, actor and critic MLP {cfg.hidden}, {self.env.num_obs} observations, "
+                  f"{self.env.num_actions} actions", flush=True)
         self._ppo_losses: dict = {}
         update = self.runner.alg.update
 
@@ -565,6 +630,7 @@ class Trainer:
         return SaftConfig(
             positives=tuple(t.positives) or ("identity",), negatives=image_negatives or None, beta=c.beta,
             micro_batch=c.update_batch, fill=tuple(t.background), reward_range=tuple(t.reward_range),
+            distributed=self.rank.world_size > 1,
         )
 
     # -- the fixed evaluation set for EPIC --------------------------------------------------------------------
@@ -574,14 +640,15 @@ class Trainer:
         cfg, env = self.cfg, self.env
         gen = torch.Generator(device=self.device)
         gen.manual_seed(cfg.seed + 7)
+        worlds = self.num_local_envs
         per_step = max(1, math.ceil(cfg.epic_states / 16))
-        steps = math.ceil(cfg.epic_states / min(per_step, cfg.num_envs))
-        per_step = min(per_step, cfg.num_envs)
+        steps = math.ceil(cfg.epic_states / min(per_step, worlds))
+        per_step = min(per_step, worlds)
         frames, gts = [], []
         for _ in range(steps):
-            actions = torch.rand((cfg.num_envs, env.num_actions), generator=gen, device=self.device) * 2 - 1
+            actions = torch.rand((worlds, env.num_actions), generator=gen, device=self.device) * 2 - 1
             env.step(actions)
-            idx = torch.randperm(cfg.num_envs, generator=gen, device=self.device)[:per_step]
+            idx = torch.randperm(worlds, generator=gen, device=self.device)[:per_step]
             frames.append(env.render().pixels.index_select(0, idx).clone())
             gts.append(env.gt_reward().index_select(0, idx).clone())
         self.eval_pixels = torch.cat(frames)[: cfg.epic_states]
@@ -613,13 +680,14 @@ class Trainer:
         cfg, env = self.cfg, self.env
         updater = SaftUpdater(self.reward_model, "pretrain", self.updater_config())
         gen = torch.Generator(device=self.device)
-        gen.manual_seed(cfg.seed + 11)
-        log = CsvLog(self.run_dir / "pretrain.csv")
+        gen.manual_seed(self.rank_seed + 11)
+        log = CsvLog(self.run_dir / "pretrain.csv") if self.rank.is_main else NoLog()
         bar = bar_factory(range(cfg.pretrain_updates), desc="pretrain")
+        worlds = self.num_local_envs
         for step in bar:
-            actions = torch.rand((cfg.num_envs, env.num_actions), generator=gen, device=self.device) * 2 - 1
+            actions = torch.rand((worlds, env.num_actions), generator=gen, device=self.device) * 2 - 1
             env.step(actions)
-            idx = torch.randint(0, cfg.num_envs, (min(cfg.pretrain_batch, cfg.num_envs),), generator=gen,
+            idx = torch.randint(0, worlds, (min(cfg.pretrain_batch, worlds),), generator=gen,
                                 device=self.device)
             pixels = env.render().pixels.index_select(0, idx)
             gt = env.gt_reward().index_select(0, idx)
@@ -632,14 +700,48 @@ class Trainer:
                         writer.add_scalar(f"Pretrain/{k}", v, step)
                 if hasattr(bar, "set_postfix"):
                     bar.set_postfix(loss=f"{row.get('loss', float('nan')):.4f}")
-            if self.stop.signum is not None:
+            if self.stop_requested():
                 break
         env.reset()
         self.pretrained = True
 
+    # -- distributed runs ------------------------------------------------------------------------------------
+    def stop_requested(self) -> bool:
+        """A signal asked to stop; in a distributed run, on any rank (so that all ranks stop together)."""
+        asked = self.stop.signum is not None
+        if self.rank.world_size == 1:
+            return asked
+        import torch.distributed as dist
+
+        flag = torch.tensor([1.0 if asked else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+    def rank_shard(self) -> dict:
+        """This rank's own part of a checkpoint (its worlds, their statistics, its sampler and RNG streams)."""
+        shard = {"env": self.env.state_dict(), "stats": self.wrapped.stats.state_dict(), "rng": rng_state()}
+        if self.sampler is not None:
+            shard["sampler"] = self.sampler.state_dict()
+        if self.updater is not None:
+            shard["queries"] = self.updater.oracle.queries_used
+        return to_cpu(shard)
+
     # -- checkpoints -----------------------------------------------------------------------------------------
     def save(self, iteration: int) -> Path:
-        """Everything needed to continue exactly: policy, adapters, optimisers, sampler, env, RNG states."""
+        """Everything needed to continue exactly: policy, adapters, optimisers, sampler, env, RNG states.
+
+        Distributed (every rank calls it): the shared parts (policy, adapters, optimisers) are rank 0's, and
+        ``state["ranks"][r]`` holds rank r's own parts, gathered to rank 0, which alone writes the file.
+        """
+        shards = None
+        if self.rank.world_size > 1:
+            import torch.distributed as dist
+
+            shards = [None] * self.rank.world_size if self.rank.is_main else None
+            dist.gather_object(self.rank_shard(), shards, dst=0)
+        path = self.run_dir / f"checkpoint_{iteration}.pt"
+        if not self.rank.is_main:
+            return path
         state = {
             "iteration": iteration,
             "config": dataclasses.asdict(self.cfg),
@@ -656,7 +758,8 @@ class Trainer:
             state["updater"] = {"updates": self.updater.updates, "queries": self.updater.oracle.queries_used}
         if self.sampler is not None:
             state["sampler"] = self.sampler.state_dict()
-        path = self.run_dir / f"checkpoint_{iteration}.pt"
+        if shards is not None:
+            state["ranks"] = shards
         atomic_torch_save(state, path)
         return path
 
@@ -679,6 +782,15 @@ class Trainer:
         self.queries = state["queries"]
         self.start_iteration = state["iteration"]
         set_rng_state(state["rng"])
+        if "ranks" in state:  # a distributed run: this rank's own worlds, sampler and streams
+            shard = state["ranks"][self.rank.rank]
+            self.env.load_state_dict(shard["env"])
+            self.wrapped.stats.load_state_dict(shard["stats"])
+            if self.sampler is not None:
+                self.sampler.load_state_dict(shard["sampler"])
+            if self.updater is not None:
+                self.updater.oracle.queries_used = shard["queries"]
+            set_rng_state(shard["rng"])
 
     # -- the loop --------------------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -692,20 +804,24 @@ class Trainer:
         bar_factory = (lambda it, **kw: it) if cfg.quiet else (lambda it, **kw: tqdm(it, dynamic_ncols=True,
                                                                                           mininterval=1.0, **kw))
         del quiet
-        writer = SummaryWriter(log_dir=str(self.run_dir), flush_secs=10)
+        main = self.rank.is_main  # in a distributed run, rank 0 alone logs, checkpoints and writes videos
+        if not main:
+            bar_factory = lambda it, **kw: it  # noqa: E731
+        writer = SummaryWriter(log_dir=str(self.run_dir), flush_secs=10) if main else NoLog()
         try:
             if self.resume_state is not None:
                 self.restore(self.resume_state)
             else:
-                atomic_write_text(self.run_dir / "config.json", json.dumps(dataclasses.asdict(cfg), indent=2))
-                if self.reward_model is not None and cfg.epic_interval:
+                if main:
+                    atomic_write_text(self.run_dir / "config.json", json.dumps(dataclasses.asdict(cfg), indent=2))
+                if main and self.reward_model is not None and cfg.epic_interval:
                     self.collect_eval_set()
                 if self.reward_model is not None and cfg.pretrain_updates and cfg.method != "gt":
                     self.pretrain(writer, bar_factory)
-            log = CsvLog(self.run_dir / "progress.csv", keep_until=self.start_iteration)
+            log = CsvLog(self.run_dir / "progress.csv", keep_until=self.start_iteration) if main else NoLog()
             last: dict = {}
             bar = bar_factory(range(self.start_iteration, cfg.iterations), desc=f"{cfg.task} {cfg.method}",
-                              initial=self.start_iteration, total=cfg.iterations) if not cfg.quiet else \
+                              initial=self.start_iteration, total=cfg.iterations) if not cfg.quiet and main else \
                 range(self.start_iteration, cfg.iterations)
             it = self.start_iteration - 1
             for it in bar:
@@ -715,17 +831,20 @@ class Trainer:
                                     aux=f"{last.get('aux_loss', float('nan')):.3g}",
                                     sps=f"{last['env_steps_per_s']:.0f}")
                 done = it + 1
-                if self.stop.signum is not None:
+                if self.stop_requested():
                     path = self.save(done)
-                    print(f"saved {path} after iteration {it}; resume with --resume {self.run_dir}", flush=True)
-                    raise SystemExit(128 + self.stop.signum)
+                    if main:
+                        print(f"saved {path} after iteration {it}; resume with --resume {self.run_dir}", flush=True)
+                    raise SystemExit(128 + (self.stop.signum or signal.SIGTERM))
                 if done % cfg.save_interval == 0:
                     self.save(done)
-            if self.stop.signum is None:
+            if not self.stop_requested():
                 path = self.save(it + 1)
-                print(f"done: {cfg.iterations} iterations; checkpoint {path}", flush=True)
-            if cfg.video:
+                if main:
+                    print(f"done: {cfg.iterations} iterations; checkpoint {path}", flush=True)
+            if cfg.video and main:
                 print(f"video: {self.write_video()}", flush=True)
+            self.dump_for_tests()
             return last
         finally:
             writer.close()
@@ -737,16 +856,27 @@ class Trainer:
             torch.cuda.reset_peak_memory_stats()
         t0 = time.perf_counter()
         self.runner.current_learning_iteration = it
-        self.runner.learn(1)  # one rollout (the wrapper scores it and fills the sample) and one PPO update
+        # One rollout (the wrapper scores it and fills the sample) and one PPO update; distributed, rsl-rl
+        # prints a line per learn() as it broadcasts the parameters: not needed once per iteration.
+        with contextlib.redirect_stdout(io.StringIO()) if self.rank.world_size > 1 else contextlib.nullcontext():
+            self.runner.learn(1)
         figures: dict[str, float] = {}
         if self.updater is not None:
             sample = self.make_sample()
             figures = {k: float(v) for k, v in self.updater.update(sample).items()}
             self.queries = self.updater.queries
+            if self.rank.world_size > 1:  # each rank's oracle labels its own pairs: the run asked them all
+                import torch.distributed as dist
+
+                asked = torch.tensor([float(self.queries)], dtype=torch.float64, device=self.device)
+                dist.all_reduce(asked, op=dist.ReduceOp.SUM)
+                self.queries = int(asked.item())
             self.sampler.next_rollout()
         if self.device.startswith("cuda"):
             torch.cuda.synchronize()
         elapsed = time.perf_counter() - t0
+        if self.rank.world_size > 1:
+            self.wrapped.stats.all_reduce()  # the figures of all worlds, not rank 0's alone
         row = {"iteration": it, "env_steps": (it + 1) * cfg.num_envs * cfg.rollout_steps, **self.wrapped.stats.read()}
         row["aux_loss"] = figures.get("loss", float("nan"))
         row["queries"] = self.queries
@@ -758,8 +888,8 @@ class Trainer:
         for k, v in figures.items():
             if k != "loss":
                 row[f"aux_{k}"] = v
-        if self.reward_model is not None and cfg.epic_interval and (it % cfg.epic_interval == 0
-                                                                     or it == cfg.iterations - 1):
+        if self.rank.is_main and self.reward_model is not None and cfg.epic_interval and (
+                it % cfg.epic_interval == 0 or it == cfg.iterations - 1):
             row["epic"] = self.epic()
         log.append(row)
         for k, v in row.items():
@@ -788,6 +918,17 @@ class Trainer:
             return CalRlrSample(cal, rlr)
         return cal if cal is not None else rlr
 
+    def dump_for_tests(self) -> None:
+        """Test hook: with SAFT_DUMP_ADAPTERS=DIR, each rank writes its adapters and actor to DIR/rank{r}.pt."""
+        folder = os.environ.get("SAFT_DUMP_ADAPTERS")
+        if not folder:
+            return
+        state = {"actor": to_cpu(self.runner.alg.actor.state_dict())}
+        if self.reward_model is not None:
+            state["adapter"] = [p.detach().cpu().clone() for p in self.reward_model.trainable_parameters()]
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        atomic_torch_save(state, Path(folder) / f"rank{self.rank.rank}.pt")
+
     # -- video -----------------------------------------------------------------------------------------------
     @torch.no_grad()
     def write_video(self) -> Path:
@@ -797,7 +938,7 @@ class Trainer:
 
         cfg, env = self.cfg, self.env
         policy = self.runner.get_inference_policy(device=self.device)
-        n = min(cfg.video_worlds, cfg.num_envs)
+        n = min(cfg.video_worlds, self.num_local_envs)
         obs = env.get_observations()
         frames = []
         for t in range(cfg.video_steps):
@@ -828,13 +969,21 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
     parser = build_parser()
     cfg = parse_config(argv, parser)
+    from saft_warp import distributed
+
     try:
-        trainer = Trainer(cfg)
-    except (ValueError, FileNotFoundError, KeyError) as err:
-        parser.error(str(err).splitlines()[0] if str(err) else repr(err))
-    print(f"run folder: {trainer.run_dir}", flush=True)
-    print("settings: " + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(trainer.cfg).items()), flush=True)
-    trainer.run()
+        try:
+            trainer = Trainer(cfg)
+        except (ValueError, FileNotFoundError, KeyError) as err:
+            parser.error(str(err).splitlines()[0] if str(err) else repr(err))
+        if trainer.rank.is_main:
+            print(f"run folder: {trainer.run_dir}", flush=True)
+            print("settings: " + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(trainer.cfg).items()),
+                  flush=True)
+        trainer.run()
+    finally:
+        if cfg.distributed:
+            distributed.shutdown()
     return 0
 
 
