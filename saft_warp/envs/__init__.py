@@ -20,6 +20,7 @@ _TASKS: dict[str, tuple[str, str, str]] = {
     "cartpole": ("saft_warp.envs.cartpole", "CartPoleEnv", "CartPoleConfig"),
     "mountaincar": ("saft_warp.envs.mountaincar", "MountainCarEnv", "MountainCarConfig"),
     "reach": ("saft_warp.envs.reach", "ReachEnv", "ReachConfig"),
+    "repose": ("saft_warp.envs.repose", "ReposeCubeEnv", "ReposeConfig"),
 }
 
 
