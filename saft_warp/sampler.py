@@ -33,6 +33,9 @@ class SamplerConfig:
     """Also keep, for each CAL anchor, the same world's frame ``past_lag`` steps earlier (Reach's soft negative)."""
     past_lag: int = 8
     """How many steps back the past-observation negative lies."""
+    view_negative: bool = False
+    """Also keep, for each CAL anchor, the same world and step seen from another camera (ReposeCube's opposite
+    view, re-rendered: the ``view`` frames passed to ``observe``)."""
     rlr_windows: int = 0
     """Worlds whose window of ``rlr_window`` consecutive frames is kept per rollout (0: none)."""
     rlr_window: int = 32
@@ -83,6 +86,7 @@ class RolloutSampler:
         self.past_lag = lag
         self.cal_past = frames(self.cal_per_step * T) if cfg.past_negative else None
         self.cal_has_past = torch.zeros(self.cal_per_step * T, dtype=torch.bool, device=self.device)
+        self.cal_view = frames(self.cal_per_step * T) if cfg.view_negative else None
         # A ring of the last `lag + 1` full frames is too big at scale; keep only the frames of the worlds that
         # will be sampled `lag` steps later: the worlds are drawn one rollout ahead (below), so we know them.
         self._future_worlds = torch.zeros((T, self.cal_per_step), dtype=torch.long, device=self.device)
@@ -143,8 +147,10 @@ class RolloutSampler:
         states: torch.Tensor | None = None,
         gt: torch.Tensor | None = None,
         dones: torch.Tensor | None = None,
+        view: torch.Tensor | None = None,
     ) -> None:
-        """Keep this step's share of the sample. ``pixels`` (N, 3, H, W) is the frame the reward was computed on."""
+        """Keep this step's share of the sample. ``pixels`` (N, 3, H, W) is the frame the reward was computed on;
+        ``view`` the same step from the negative camera (with ``view_negative``)."""
         T = self.cfg.rollout_steps
         t = self.t
         if t >= T:
@@ -155,6 +161,10 @@ class RolloutSampler:
             slots = slice(t * k, (t + 1) * k)
             self.cal_anchors[slots] = pixels.index_select(0, worlds)
             self.cal_worlds[slots] = worlds
+            if self.cal_view is not None:
+                if view is None:
+                    raise ValueError("sampler: the view negative needs each step's frames from the other camera")
+                self.cal_view[slots] = view.index_select(0, worlds)
             if self.cal_past is not None:
                 lag = self.past_lag
                 # Keep the frames of the worlds that step t + lag will sample, in ring slot (t mod (lag + 1)).

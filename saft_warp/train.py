@@ -341,7 +341,9 @@ class VLMRewardEnv:
             if self.sampler is not None:
                 needs_gt = self.method == "pbrl" or self.sampler.cfg.gt_samples > 0
                 states = self.env.state_vector() if self.sampler.cfg.rlr_windows else None
-                self.sampler.observe(pixels, states=states, gt=gt if needs_gt else None)
+                # ReposeCube's hard negative is the same state seen from the opposite camera (re-rendered).
+                view = self.env.render(camera="opposite").pixels if self.sampler.cfg.view_negative else None
+                self.sampler.observe(pixels, states=states, gt=gt if needs_gt else None, view=view)
         self.stats.add(gt, vlm, dones, extras.get("log", {}))
         return obs, rewards, dones, extras
 
@@ -584,6 +586,7 @@ class Trainer:
                 rollout_steps=cfg.rollout_steps,
                 cal_samples=cfg.cal_samples if "cal" in m else 0,
                 past_negative="cal" in m and "past" in self.task_cfg.negatives,
+                view_negative="cal" in m and "opposite" in self.task_cfg.negatives,
                 rlr_windows=cfg.rlr_windows if "rlr" in m else 0,
                 rlr_window=cfg.rlr_window,
                 pbrl_pairs=cfg.pbrl_pairs if m == "pbrl" else 0,
@@ -626,7 +629,8 @@ class Trainer:
         from saft_warp.saft import SaftConfig
 
         c, t = self.cfg, self.task_cfg
-        image_negatives = tuple(n for n in t.negatives if n != "past")  # "past": the sampler brings them
+        # "past" (Reach) and "opposite" (ReposeCube's other camera) are frames the sampler brings, not augmentations.
+        image_negatives = tuple(n for n in t.negatives if n not in ("past", "opposite"))
         return SaftConfig(
             positives=tuple(t.positives) or ("identity",), negatives=image_negatives or None, beta=c.beta,
             micro_batch=c.update_batch, fill=tuple(t.background), reward_range=tuple(t.reward_range),
@@ -908,6 +912,8 @@ class Trainer:
                 # Anchors of the first `past_lag` steps have no past frame yet: only the others are used.
                 first = s.past_lag * s.cal_per_step
                 cal = CalSample(s.cal_anchors[first:], s.cal_past[first:].unsqueeze(1))
+            elif s.cal_view is not None:
+                cal = CalSample(s.cal_anchors, s.cal_view.unsqueeze(1))
             else:
                 cal = CalSample(s.cal_anchors)
         if "rlr" in m:

@@ -224,9 +224,7 @@ def test_keep_pretrained_run_holds_the_model_before_and_after_saft(saft_run):
     assert again.reused and again.final_checkpoint == saft_run.final_checkpoint
 
 
-def test_repose_set_is_a_clear_error_until_its_scene_exists(shared):
-    if "repose" in envs.tasks():
-        pytest.skip("the repose env is registered: its rotation set is tested with it")
+def test_repose_set_is_a_clear_error_until_it_is_wired(shared):
     with pytest.raises(ValueError, match="repose"):
         sets.load_or_build(sets.EvalSetConfig(task="repose", cache_dir=str(shared / "cache")))
 

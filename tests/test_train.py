@@ -59,6 +59,17 @@ def test_every_method_runs_and_writes_logs_and_checkpoints(tmp_path, task, metho
         assert len(rows(run_dir, "pretrain.csv")) >= 1
 
 
+@pytest.mark.parametrize("task", ["reach", "repose"])
+def test_saft_cal_brings_its_own_negatives_on_reach_and_repose(tmp_path, task):
+    """Reach's soft negative is the same world's frame a few steps earlier; ReposeCube's hard negative is the
+    same state re-rendered from the opposite camera. Both reach the CAL loss (its negative spread is logged)."""
+    run_dir = run(tmp_path, "--task", task, "--method", "saft-cal", "--iterations", "2", "--pretrain-updates", "1",
+                  name=task)
+    for r in rows(run_dir):
+        assert float(r["aux_cal_spread_neg"]) > 0.0
+        assert int(float(r["aux_images"])) > 0
+
+
 def test_cal_methods_refuse_a_task_without_positives(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         train.main([*SMALL, "--log-dir", str(tmp_path), "--task", "mountaincar", "--method", "saft-cal"])

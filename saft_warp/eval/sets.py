@@ -244,9 +244,10 @@ def _repose_rotations(cfg: EvalSetConfig) -> EvalSet:
     from saft_warp import envs
 
     if "repose" not in envs.tasks():
-        raise ValueError("task 'repose' is not available yet: its EPIC set (10,000 random cube rotations) needs the "
+        raise ValueError("task 'repose' is not available: its EPIC set (10,000 random cube rotations) needs the "
                          "repose env's cube-only scene (saft_warp/envs/repose.py)")
-    raise ValueError("the repose env exists but provides no cube-only rotation scene for its EPIC set yet")
+    raise ValueError("the repose EPIC set (10,000 random cube rotations rendered by saft_warp.envs.repose.CubeScene) "
+                     "is not wired into saft_warp.eval yet")
 
 
 # ----------------------------------------------------------------------------------------------------------------
