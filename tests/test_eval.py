@@ -224,9 +224,28 @@ def test_keep_pretrained_run_holds_the_model_before_and_after_saft(saft_run):
     assert again.reused and again.final_checkpoint == saft_run.final_checkpoint
 
 
-def test_repose_set_is_a_clear_error_until_it_is_wired(shared):
-    with pytest.raises(ValueError, match="repose"):
-        sets.load_or_build(sets.EvalSetConfig(task="repose", cache_dir=str(shared / "cache")))
+def test_repose_set_is_random_cube_rotations_scored_from_the_cube_scene(shared):
+    from saft_warp import vlm
+    from saft_warp.envs.repose import ReposeConfig
+
+    eval_set = sets.load_or_build(sets.EvalSetConfig(task="repose", rotations=12, cache_dir=str(shared / "cache")))
+    assert eval_set.states.shape == (12, 4)
+    q = eval_set.states.double() / eval_set.states.double().norm(dim=1, keepdim=True)
+    cfg = ReposeConfig()
+    normal = torch.tensor(cfg.pink_normal, dtype=torch.float64)
+    # the pink normal rotated by q (x, y, z, w): its z component, written out
+    x, y, z, w = q.unbind(1)
+    rot = torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
+                       torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
+                       torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1)], 1)
+    up = (rot @ normal)[:, 2].clamp(-1, 1)
+    assert torch.allclose(eval_set.gt.double(), 1.0 / (torch.arccos(up) + cfg.reward_offset), atol=1e-4)
+    model = vlm.load_reward_model("tiny-random", goal="only the pink side of the cube is visible")
+    scorer = sets.ScorerPool(batch=8).get("repose", model)
+    frames = scorer.frames(eval_set.states)
+    assert frames.shape[0] == 12 and len({f.numpy().tobytes() for f in frames}) == 12  # every rotation differs
+    report = sets.epic_report(model, eval_set, scorer)
+    assert report["states"] == 12 and 0.0 <= report["epic"] <= 1.0
 
 
 # ------------------------------------------------------------------------------------------------------------------

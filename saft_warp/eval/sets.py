@@ -61,6 +61,7 @@ class EvalSetConfig:
     seed: int = _doc(0, "seed of the environments and of the random policy and the state draw")
     device: str = _doc("cpu", "torch/Warp device the rollouts run on")
     cache_dir: str = _doc("results/eval/cache", "folder of the cached sets (and of gt policies trained for them)")
+    rotations: int = _doc(10_000, "ReposeCube: random cube rotations in its set instead of rollouts (paper A.5)")
 
     def __post_init__(self) -> None:
         for name in ("random_states", "policy_states"):
@@ -246,8 +247,25 @@ def _repose_rotations(cfg: EvalSetConfig) -> EvalSet:
     if "repose" not in envs.tasks():
         raise ValueError("task 'repose' is not available: its EPIC set (10,000 random cube rotations) needs the "
                          "repose env's cube-only scene (saft_warp/envs/repose.py)")
-    raise ValueError("the repose EPIC set (10,000 random cube rotations rendered by saft_warp.envs.repose.CubeScene) "
-                     "is not wired into saft_warp.eval yet")
+    from saft_warp.envs.repose import random_orientations
+
+    # The paper's ReposeCube set: random cube rotations rendered directly (no rollout, no gt policy); the
+    # "states" are the orientations (x, y, z, w), which RotationScorer renders. Random and policy counts add up.
+    count = cfg.rotations
+    if isinstance(count, bool) or not isinstance(count, int) or count < 2:
+        raise ValueError(f"rotations must be an integer >= 2, got {count!r}")
+    quats = random_orientations(count, seed=cfg.seed)
+    gt = _cube_gt(quats)  # drawn from the seed in milliseconds: nothing to cache
+    source = torch.full((count,), SOURCE_RANDOM, dtype=torch.int8)
+    return EvalSet("repose", quats.float(), gt.float().cpu(), source, {"kind": "random cube rotations",
+                                                                       "count": count, "seed": cfg.seed}, None)
+
+
+def _cube_gt(quats: torch.Tensor) -> torch.Tensor:
+    from saft_warp.envs.repose import ReposeConfig, pink_up_angle
+
+    cfg = ReposeConfig()
+    return 1.0 / (pink_up_angle(quats, cfg.pink_normal) + cfg.reward_offset)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -318,6 +336,47 @@ class StateScorer:
             raise ValueError(f"states must be (N, {self.env.state_dim}), got {tuple(states.shape)}")
 
 
+class RotationScorer:
+    """ReposeCube's scorer: renders cube orientations (N, 4) with the cube-only scene of the task's top camera
+    (``saft_warp.envs.repose.CubeScene``) in batches and scores them, as ``StateScorer`` does for states."""
+
+    def __init__(self, task: str, image_size: tuple[int, int], mean: Any, std: Any, device: str,
+                 batch: int = 256) -> None:
+        from saft_warp.envs.repose import CubeScene
+
+        self.task = task
+        self.batch = batch
+        self.key = (task, tuple(image_size), tuple(mean), tuple(std), str(device))
+        self.scene = CubeScene(batch=batch, device=device, image_size=tuple(image_size),
+                               normalization=(tuple(mean), tuple(std)))
+
+    @classmethod
+    def for_model(cls, task: str, model: Any, batch: int = 256) -> RotationScorer:
+        return cls(task, model.image_size, model.mean, model.std, str(model.device), batch)
+
+    def _check(self, model: Any, quats: torch.Tensor) -> None:
+        if tuple(model.image_size) != self.key[1] or tuple(model.mean) != self.key[2]:
+            raise ValueError(f"this scorer renders {self.key[1]} with mean {self.key[2]}; the model takes "
+                             f"{tuple(model.image_size)} with mean {tuple(model.mean)}")
+        if quats.ndim != 2 or quats.shape[1] != 4:
+            raise ValueError(f"cube orientations must be (N, 4) quaternions, got {tuple(quats.shape)}")
+
+    @torch.no_grad()
+    def rewards(self, model: Any, quats: torch.Tensor) -> torch.Tensor:
+        """(N,) float32 rewards of ``model`` on the renders of ``quats``, on the CPU."""
+        self._check(model, quats)
+        out = []
+        for chunk in quats.split(self.batch):
+            out.append(model.reward(self.scene.render(chunk.to(self.scene.device)).pixels)[: chunk.shape[0]].cpu())
+        return torch.cat(out).float()
+
+    @torch.no_grad()
+    def frames(self, quats: torch.Tensor) -> torch.Tensor:
+        """(N, H, W, 3) uint8 renders of ``quats``, on the CPU."""
+        return torch.cat([self.scene.render(c.to(self.scene.device)).rgb[: c.shape[0]].cpu().clone()
+                          for c in quats.split(self.batch)])
+
+
 class ScorerPool:
     """One :class:`StateScorer` per (task, input size, normalisation, device)."""
 
@@ -328,7 +387,8 @@ class ScorerPool:
     def get(self, task: str, model: Any) -> StateScorer:
         key = (task, tuple(model.image_size), tuple(model.mean), tuple(model.std), str(model.device))
         if key not in self._scorers:
-            self._scorers[key] = StateScorer.for_model(task, model, self.batch)
+            scorer_class = RotationScorer if task == "repose" else StateScorer
+            self._scorers[key] = scorer_class.for_model(task, model, self.batch)
         return self._scorers[key]
 
 
