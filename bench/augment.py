@@ -6,10 +6,9 @@ CPU:  python bench/augment.py --device cpu --quick  (tiny, to check the script)
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
-import json
 import math
-import pathlib
 import platform
 import time
 
@@ -130,12 +129,9 @@ def main() -> None:
             f"{row['op']:>12}: warp {row['warp_images_per_s']:>14,.0f} img/s ({row['warp_ms']:.3f} ms)   "
             f"torch {row['torch_images_per_s']:>14,.0f} img/s   x{row['speedup']:.2f}"
         )
-    if args.out is None and args.quick:
-        return  # a check of the script, not a result to keep
-    path = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "augment.json")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {path}")
+    path = write_results(report, "augment", args.out, args.quick)
+    if path is not None:
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

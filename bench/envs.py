@@ -24,10 +24,9 @@ SensorCamera cannot draw, so it gets ``env_physics``, ``env_render`` and ``rende
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
 import gc
-import json
-import pathlib
 import platform
 import time
 
@@ -254,13 +253,9 @@ def main() -> None:
         "targets": targets,
         "breakdown_ms_per_step": breakdown,
     }
-    if args.out is None and args.quick:
-        print("--quick: no JSON written (pass --out to write one)")
-        return
-    out = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "envs.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"wrote {out} ({report['wall_s']:.0f} s)")
+    out = write_results(report, "envs", args.out, args.quick)
+    if out is not None:
+        print(f"wrote {out} ({report['wall_s']:.0f} s)")
 
 
 if __name__ == "__main__":

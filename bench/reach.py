@@ -10,9 +10,8 @@ the NaN check off as in training. The JSON fragment sits beside CartPole's figur
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
-import json
-import pathlib
 import platform
 import time
 
@@ -92,12 +91,9 @@ def main() -> None:
         "torch": torch.__version__,
         "results": results,
     }
-    if args.out is None and args.quick:
-        return  # a check of the script, not a result to keep
-    path = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "reach.json")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {path}")
+    path = write_results(report, "reach", args.out, args.quick)
+    if path is not None:
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

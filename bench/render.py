@@ -23,10 +23,9 @@ What is measured
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
 import gc
-import json
-import pathlib
 import platform
 import time
 
@@ -247,13 +246,9 @@ def main() -> None:
         "targets": targets,
         "checks": {name: {str(s): c for s, c in by.items()} for name, by in checks.items()},
     }
-    if args.out is None and args.quick:
-        print("--quick: no JSON written (pass --out to write one)")
-        return
-    out = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "render.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"wrote {out}")
+    out = write_results(report, "render", args.out, args.quick)
+    if out is not None:
+        print(f"wrote {out}")
 
 
 if __name__ == "__main__":

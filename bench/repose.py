@@ -23,10 +23,9 @@ warm-up; every loop replays CUDA graphs where SolverMuJoCo allows it, which ``gr
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
 import gc
-import json
-import pathlib
 import platform
 import time
 
@@ -220,13 +219,9 @@ def main() -> None:
         "results": results,
         "in_hand": in_hand,
     }
-    if args.out is None and args.quick:
-        print("--quick: no JSON written (pass --out to write one)")
-        return
-    out = pathlib.Path(args.out or pathlib.Path(__file__).parent / "results" / "repose.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"wrote {out} ({report['wall_s']:.0f} s)")
+    out = write_results(report, "repose", args.out, args.quick)
+    if out is not None:
+        print(f"wrote {out} ({report['wall_s']:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -15,10 +15,10 @@ the wall-clock of a base iteration.
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
 import csv
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -116,15 +116,9 @@ def main() -> None:
         "saft_over_base_wall_clock_target": 1.25,
     }
     print(json.dumps(result["targets"], indent=1))
-    if quick and args.out is None:
-        print("--quick: no JSON written (pass --out to write one)")
-        return
-    out = Path(args.out or Path(__file__).parent / "results" / "train_cartpole.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    out = write_results(result, "train_cartpole", args.out, quick)
+    if out is not None:
+        print(f"wrote {out}")
 
 
 if __name__ == "__main__":

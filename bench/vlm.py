@@ -22,11 +22,11 @@ which). Needs the project installed (``pip install -e .``) for ``saft_warp``'s W
 
 from __future__ import annotations
 
+from results_file import write_results
 import argparse
 import copy
 import gc
 import json
-import pathlib
 import platform
 import sys
 import time
@@ -393,11 +393,8 @@ def main() -> None:
     results["wall_s"] = time.perf_counter() - t_start
     print(json.dumps(summary, indent=2), flush=True)
 
-    out = args.out or (None if quick else str(pathlib.Path(__file__).resolve().parent / "results" / "vlm.json"))
-    if out:
-        path = pathlib.Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(results, indent=2, default=str))
+    path = write_results(results, "vlm", args.out, quick)
+    if path is not None:
         print(f"[vlm bench] wrote {path} in {results['wall_s']:.0f} s", flush=True)
 
 

@@ -1,0 +1,22 @@
+"""Where and how every benchmark writes its results: ``bench/results/<name>.json``, through a temporary file
+that is renamed, so a benchmark killed mid-write never leaves half a results file."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+
+def write_results(report: dict, name: str, out: str | None, quick: bool) -> pathlib.Path | None:
+    """Write ``report`` to ``out`` (default ``bench/results/<name>.json``); with ``quick`` and no ``out``, nothing:
+    a --quick run checks the script, it is not a result to keep. Returns the path written, or None."""
+    if out is None and quick:
+        print("--quick: no JSON written (pass --out to write one)")
+        return None
+    path = pathlib.Path(out or pathlib.Path(__file__).resolve().parent / "results" / f"{name}.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+    return path
