@@ -20,3 +20,24 @@ def write_results(report: dict, name: str, out: str | None, quick: bool) -> path
     tmp.write_text(json.dumps(report, indent=2, default=str) + "\n")
     os.replace(tmp, path)
     return path
+
+
+def merge_section(path: str | os.PathLike, section: str, report: dict) -> pathlib.Path:
+    """Put ``report`` under ``section`` of the results file at ``path`` (kept otherwise), atomically: how the
+    Reach and ReposeCube figures sit beside CartPole's in ``envs.json``."""
+    path = pathlib.Path(path)
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[section] = report
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 5 or sys.argv[1] != "merge":
+        print("usage: python bench/results_file.py merge RESULTS.json SECTION REPORT.json", file=sys.stderr)
+        raise SystemExit(2)
+    print(merge_section(sys.argv[2], sys.argv[3], json.loads(pathlib.Path(sys.argv[4]).read_text())))
