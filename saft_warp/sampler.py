@@ -224,10 +224,11 @@ class RolloutSampler:
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        self.generator.set_state(state["generator"])
+        # RNG states are CPU byte tensors; a checkpoint loaded with map_location=cuda has moved them
+        self.generator.set_state(state["generator"].cpu())
         self.t = state["t"]
         self._rlr_start = state["rlr_start"]
         if "host_generator" in state:
-            self._cpu_gen().set_state(state["host_generator"])
+            self._cpu_gen().set_state(state["host_generator"].cpu())
         self._future_worlds.copy_(state["future_worlds"])
         self._rlr_worlds.copy_(state["rlr_worlds"])
