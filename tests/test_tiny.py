@@ -264,6 +264,26 @@ def test_train_tiny_quick_writes_weights_that_load(tmp_path):
     assert backbone.image_size == (64, 64) and backbone.weights == str(out)
 
 
+def test_train_tiny_snapshots_are_scored_and_keep_aim_picks_the_most_tasks_in_range(tmp_path):
+    out = tmp_path / "tiny.safetensors"
+    report = train(TinyTrainConfig(tasks="cartpole,mountaincar", device="cpu", quick=True, out=str(out), quiet=True,
+                                   snapshots="0.5", keep="aim"))
+    snapshot = tmp_path / "tiny-50pct.safetensors"
+    assert snapshot.is_file()
+    candidates = report["candidates"]
+    assert [c["weights"] for c in candidates] == [str(snapshot), str(out)]
+    assert [c["steps"] for c in candidates] == [2, 3]  # the quick run's 3 steps, the snapshot half-way
+    for c in candidates:  # the count is of EPIC values within the aim, written out here
+        assert c["tasks_in_aim"] == sum(0.2 <= row["epic"] <= 0.45 for row in c["zero_shot"].values())
+    best = max(c["tasks_in_aim"] for c in candidates)
+    chosen = [c for c in candidates if c["tasks_in_aim"] == best][-1]  # the later one on ties
+    assert report["zero_shot"] == chosen["zero_shot"] and report["training"]["steps"] == chosen["steps"]
+    kept = load_backbone("saft-tiny", checkpoint=out)
+    from_chosen = load_backbone("saft-tiny", checkpoint=chosen["weights"])
+    for a, b in zip(kept.model.state_dict().values(), from_chosen.model.state_dict().values()):
+        assert torch.equal(a, b)
+
+
 # -- bad input -----------------------------------------------------------------------------------------------------
 
 
@@ -297,5 +317,11 @@ def test_bad_input_is_refused(tmp_path, monkeypatch):
         CaptionVocabulary(["pendulum"])
     with pytest.raises(ValueError, match="--batch"):
         check_config(TinyTrainConfig(tasks="cartpole,mountaincar", batch=1))
+    with pytest.raises(ValueError, match="--snapshots"):
+        check_config(TinyTrainConfig(snapshots="0.5,1.5"))
+    with pytest.raises(ValueError, match="--snapshots"):
+        check_config(TinyTrainConfig(snapshots="half"))
+    with pytest.raises(ValueError, match="--keep"):
+        check_config(TinyTrainConfig(keep="best"))
     with pytest.raises(ValueError, match="--tasks"):
         check_config(TinyTrainConfig(tasks="pendulum"))

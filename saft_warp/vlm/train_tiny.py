@@ -36,6 +36,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -86,11 +87,25 @@ class TinyTrainConfig:
     seed: int = _arg(0, "seed of the data, the initialisation and the batches")
     threads: int | None = _arg(None, "torch CPU threads (default: torch's; on a busy shared CPU 1 is fastest)")
     out: str = _arg(str(default_weights_file()), "weights file to write (fp16 safetensors); <out>.json beside it")
+    snapshots: str = _arg("", "comma-separated fractions of the training budget (e.g. 0.25,0.5) at which the weights "
+                              "are also written (<out>-<pct>pct.safetensors) and evaluated")
+    keep: str = _arg("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, the "
+                              "one with the most tasks at zero-shot EPIC within [0.2, 0.45]; the later one on ties)")
     quick: bool = _arg(False, "a pipeline check: tiny data, 3 steps, small evaluation")
     quiet: bool = _arg(False, "no progress bar")
 
     def task_list(self) -> list[str]:
         return [t.strip() for t in self.tasks.split(",") if t.strip()]
+
+    def snapshot_fractions(self) -> list[float]:
+        try:
+            return sorted(float(f) for f in self.snapshots.split(",") if f.strip())
+        except ValueError:
+            raise ValueError(f"--snapshots must be comma-separated fractions, got {self.snapshots!r}") from None
+
+
+AIM = (0.2, 0.45)
+"""Zero-shot EPIC the embedded model aims for: informative but imperfect, as the paper's CLIP models are."""
 
 
 QUICK = {"batch": 16, "images_per_task": 32, "variants": 2, "steps": 3, "eval_states": 32, "sweep_states": 8,
@@ -368,6 +383,10 @@ def check_config(cfg: TinyTrainConfig) -> None:
         raise ValueError(f"--steps must be >= 1, got {cfg.steps}")
     if not cfg.minutes > 0:
         raise ValueError(f"--minutes must be positive, got {cfg.minutes}")
+    if not all(0.0 < f < 1.0 for f in cfg.snapshot_fractions()):
+        raise ValueError(f"--snapshots must be fractions strictly between 0 and 1, got {cfg.snapshots!r}")
+    if cfg.keep not in ("final", "aim"):
+        raise ValueError(f"--keep must be 'final' or 'aim', got {cfg.keep!r}")
     if cfg.lr <= 0 or cfg.weight_decay < 0 or not 0.0 <= cfg.warmup < 1.0 or cfg.jitter < 0:
         raise ValueError("need --lr > 0, --weight-decay >= 0, 0 <= --warmup < 1 and --jitter >= 0")
 
@@ -419,12 +438,31 @@ def train(cfg: TinyTrainConfig) -> dict:
 
     bar = tqdm(total=cfg.steps if cfg.steps else int(budget), disable=cfg.quiet, unit="step" if cfg.steps else "s",
                dynamic_ncols=True)
+    out = Path(cfg.out)
+    pending = cfg.snapshot_fractions()
+    candidates: list[tuple[Path, dict]] = []  # (weights file, training figures) of every snapshot, then the final
+
+    def figures(step: int, seconds: float, loss_value: float) -> dict:
+        return {
+            "tasks": tasks, "images_per_task": cfg.images_per_task, "variants": cfg.variants, "jitter": cfg.jitter,
+            "steps": step, "batch": per_task * len(tasks), "lr": cfg.lr, "weight_decay": cfg.weight_decay,
+            "seed": cfg.seed, "train_seconds": round(seconds, 1), "data_seconds": round(data_s, 1),
+            "device": device, "device_name": torch.cuda.get_device_name(device) if cuda else _cpu_name(),
+            "final_loss": round(loss_value, 4), "parameters": n_params, "captions": len(vocab.captions),
+        }
+
     step, losses, t_train = 0, [], time.time()
     while True:
         elapsed = time.time() - t_train
         progress = max(step / cfg.steps if cfg.steps else 0.0, elapsed / budget)
         if progress >= 1.0:
             break
+        if pending and progress >= pending[0]:
+            fraction = pending.pop(0)
+            info = figures(step, elapsed, float(loss.detach()) if step else math.nan) | {"snapshot_of_budget": fraction}
+            path = save_weights(model, model_cfg, out.with_name(f"{out.stem}-{round(100 * fraction)}pct{out.suffix}"),
+                                info)
+            candidates.append((path, info))
         for group in optimizer.param_groups:
             group["lr"] = cfg.lr * _lr_factor(progress, cfg.warmup)
         frames, captions = [], []
@@ -458,20 +496,35 @@ def train(cfg: TinyTrainConfig) -> dict:
     train_s = time.time() - t_train
     final_loss = float(loss.detach())
 
-    info = {
-        "tasks": tasks, "images_per_task": cfg.images_per_task, "variants": cfg.variants, "jitter": cfg.jitter,
-        "steps": step, "batch": per_task * len(tasks), "lr": cfg.lr, "weight_decay": cfg.weight_decay,
-        "seed": cfg.seed, "train_seconds": round(train_s, 1), "data_seconds": round(data_s, 1),
-        "device": device, "device_name": torch.cuda.get_device_name(device) if cuda else _cpu_name(),
-        "final_loss": round(final_loss, 4), "parameters": n_params, "captions": len(vocab.captions),
-    }
-    out = save_weights(model, model_cfg, cfg.out, info)
+    info = figures(step, train_s, final_loss)
+    out = save_weights(model, model_cfg, out, info)
+    candidates.append((out, info))
     print(f"  {step} steps in {train_s:.0f} s (loss {final_loss:.3f}); weights: {out} "
           f"({out.stat().st_size / 1e6:.1f} MB)", flush=True)
 
-    evaluation = evaluate(out, tasks, device, cfg.eval_states, cfg.sweep_states, cfg.seed, cfg.eval_horizon)
+    scored = []
+    for path, figs in candidates:
+        evaluation = evaluate(path, tasks, device, cfg.eval_states, cfg.sweep_states, cfg.seed, cfg.eval_horizon)
+        in_aim = sum(AIM[0] <= row["epic"] <= AIM[1] for row in evaluation.values())
+        scored.append({"weights": str(path), "steps": figs["steps"], "train_seconds": figs["train_seconds"],
+                       "tasks_in_aim": in_aim, "zero_shot": evaluation, "training": figs})
+        if len(candidates) > 1:
+            print(f"  after {figs['steps']} steps: EPIC " + ", ".join(f"{t} {r['epic']:.3f}" for t, r in
+                                                                       evaluation.items()), flush=True)
+    chosen = scored[-1]
+    if cfg.keep == "aim":
+        chosen = max(reversed(scored), key=lambda c: c["tasks_in_aim"])  # max keeps the first: the later on ties
+        if chosen is not scored[-1]:
+            tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+            shutil.copyfile(chosen["weights"], tmp)
+            os.replace(tmp, out)
+            print(f"  kept the snapshot after {chosen['steps']} steps ({chosen['tasks_in_aim']} of {len(tasks)} "
+                  f"tasks within EPIC {AIM[0]}-{AIM[1]}) as {out}", flush=True)
+    info, evaluation = chosen["training"], chosen["zero_shot"]
     report = {"weights": str(out), "config": dataclasses.asdict(model_cfg), "training": info,
-              "loss_curve": losses, "zero_shot": evaluation, "total_seconds": round(time.time() - started, 1)}
+              "loss_curve": losses, "zero_shot": evaluation, "total_seconds": round(time.time() - started, 1),
+              "kept": cfg.keep, "aim": list(AIM),
+              "candidates": [{k: v for k, v in c.items() if k != "training"} for c in scored]}
     json_path = out.with_suffix(".json")
     tmp = json_path.with_name(f".{json_path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(report, indent=2) + "\n")
@@ -563,10 +616,22 @@ def mountaincar_expert(env: Any) -> torch.Tensor:
     return torch.where(v >= 0, 1.0, -1.0).unsqueeze(1)
 
 
-@torch.no_grad()
+_EVALUATION_SETS: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
 def evaluation_set(task: str, count: int, device: str, seed: int,
                    horizon: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(states, ground truth) of ``task``: half random policy, half the task's expert stand-in (module doc)."""
+    """(states, ground truth) of ``task``: half random policy, half the task's expert stand-in (module doc).
+    Made once per process and argument set: every snapshot is scored on the same states."""
+    key = (task, count, str(device), seed, horizon)
+    if key not in _EVALUATION_SETS:
+        _EVALUATION_SETS[key] = _make_evaluation_set(task, count, device, seed, horizon)
+    return _EVALUATION_SETS[key]
+
+
+@torch.no_grad()
+def _make_evaluation_set(task: str, count: int, device: str, seed: int,
+                         horizon: int | None) -> tuple[torch.Tensor, torch.Tensor]:
     from saft_warp import envs
 
     half = count // 2
