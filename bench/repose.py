@@ -26,6 +26,7 @@ from __future__ import annotations
 from results_file import write_results
 import argparse
 import gc
+import pathlib
 import platform
 import time
 
@@ -180,11 +181,36 @@ def main() -> None:
         print(f"{n:>6} {px or '-':>5} {what:<15} {rate:>12,.0f} {row['ms_per_step']:>9.3f}  {graph}"
               + (f" ({error})" if error else ""))
 
+    def save(done: bool) -> pathlib.Path | None:
+        """Write what is measured so far, so that a run cut off by a time limit keeps its figures."""
+        cfg = envs.task_config("repose")
+        mujoco_warp = __import__("mujoco_warp")
+        report = {
+            "gpu": gpu,
+            "device": str(device),
+            "versions": {"warp": wp.__version__, "torch": torch.__version__, "newton": __import__("newton").__version__,
+                         "mujoco_warp": getattr(mujoco_warp, "__version__", None)},
+            "timing": "wall clock between device synchronisations over consecutive steps after warm-up; env-steps/s "
+                      "= worlds x steps / seconds",
+            "settings": {"worlds": worlds, "scale": scale, "size": size, "physics_dt": cfg.physics_dt,
+                         "decimation": cfg.decimation, "solver_iterations": cfg.solver_iterations,
+                         "ls_iterations": cfg.ls_iterations, "nconmax": cfg.nconmax, "njmax": cfg.njmax,
+                         "min_time_s": min_time, "min_steps": min_steps},
+            "reference": "Isaac Lab runs this task at 8,192 envs without cameras",
+            "quick": args.quick,
+            "complete": done,
+            "wall_s": time.perf_counter() - started,
+            "results": results,
+            "in_hand": in_hand,
+        }
+        return write_results(report, "repose", args.out, args.quick)
+
     for i, n in enumerate(worlds):
         measure_worlds(n, size, args.device, min_time, min_steps, record, in_hand if i == 0 else None, episode_steps)
         gc.collect()
         if device.is_cuda:
             torch.cuda.empty_cache()
+        save(done=False)
 
     for n in scale:
         try:
@@ -199,29 +225,11 @@ def main() -> None:
         gc.collect()
         if device.is_cuda:
             torch.cuda.empty_cache()
+        save(done=False)
 
-    cfg = envs.task_config("repose")
-    report = {
-        "gpu": gpu,
-        "device": str(device),
-        "versions": {"warp": wp.__version__, "torch": torch.__version__, "newton": __import__("newton").__version__,
-                     "mujoco_warp": __import__("mujoco_warp").__version__
-                     if hasattr(__import__("mujoco_warp"), "__version__") else None},
-        "timing": "wall clock between device synchronisations over consecutive steps after warm-up; env-steps/s "
-                  "= worlds x steps / seconds",
-        "settings": {"worlds": worlds, "scale": scale, "size": size, "physics_dt": cfg.physics_dt,
-                     "decimation": cfg.decimation, "solver_iterations": cfg.solver_iterations,
-                     "ls_iterations": cfg.ls_iterations, "nconmax": cfg.nconmax, "njmax": cfg.njmax,
-                     "min_time_s": min_time, "min_steps": min_steps},
-        "reference": "Isaac Lab runs this task at 8,192 envs without cameras",
-        "quick": args.quick,
-        "wall_s": time.perf_counter() - started,
-        "results": results,
-        "in_hand": in_hand,
-    }
-    out = write_results(report, "repose", args.out, args.quick)
+    out = save(done=True)
     if out is not None:
-        print(f"wrote {out} ({report['wall_s']:.0f} s)")
+        print(f"wrote {out} ({time.perf_counter() - started:.0f} s)")
 
 
 if __name__ == "__main__":
