@@ -165,8 +165,10 @@ def dh_tool_point(q):
     return t[:3, :3] @ np.array([0.0, 0.0, TCP]) + t[:3, 3]
 
 
-def test_pd_drive_reaches_commanded_joint_targets():
-    env = make_env(num_envs=3)
+@pytest.mark.parametrize("solver", ["mujoco", "featherstone"])
+def test_pd_drive_reaches_commanded_joint_targets(solver):
+    env = make_env(num_envs=3, solver=solver)
+    assert env.cfg.solver_substeps == {"mujoco": 1, "featherstone": 8}[solver]
     generator = torch.Generator().manual_seed(1)
     # Beyond +-1 some targets pass a joint limit: the env clips them there.
     actions = torch.rand(3, 7, generator=generator) * 6.0 - 3.0
@@ -183,8 +185,9 @@ def test_pd_drive_reaches_commanded_joint_targets():
     np.testing.assert_allclose(policy[:, 17:24], actions.numpy(), atol=1e-6)
 
 
-def test_end_effector_is_the_dh_tool_point_while_stepping():
-    env = make_env(num_envs=3)
+@pytest.mark.parametrize("solver", ["mujoco", "featherstone"])
+def test_end_effector_is_the_dh_tool_point_while_stepping(solver):
+    env = make_env(num_envs=3, solver=solver)
     generator = torch.Generator().manual_seed(2)
     for _ in range(4):
         env.step(torch.rand(3, 7, generator=generator) * 2.0 - 1.0)
@@ -345,7 +348,8 @@ def test_bad_actions_state_and_config_are_rejected():
         env.set_state(torch.zeros(2, 16))
     for overrides, word in [({"substeps": 0}, "substeps"), ({"goal_low": (0.7, -0.2, 0.15)}, "goal_low"),
                             ({"stiffness": (400.0,) * 6}, "stiffness"), ({"camera_fov": 4.0}, "camera_fov"),
-                            ({"arm_joints": ("a", "b")}, "arm_joints"), ({"episode_length": 0}, "episode_length")]:
+                            ({"arm_joints": ("a", "b")}, "arm_joints"), ({"episode_length": 0}, "episode_length"),
+                            ({"solver": "xpbd"}, "solver"), ({"njmax": 0}, "njmax")]:
         with pytest.raises(ValueError, match=word):
             ReachConfig(**overrides)
     with pytest.raises(ValueError, match="default_joint_pos"):

@@ -4,10 +4,20 @@ ground truth on the top-down projection, and a camera above the end effector loo
 
 The arm is saft-warp's own Panda (``assets/franka/panda.xml``, Franka's published DH kinematics), loaded with
 Newton's importer so the official asset can be swapped in by path (``asset=...``). Seven joint-position actions
-(scale 0.5 about the default pose) are tracked by Newton's joint PD drive (target ke/kd) under
-SolverFeatherstone. As in Isaac Lab's high-PD Franka the arm has no gravity (ideal gravity compensation, which
-Franka's own controller provides), with Isaac Lab's high-PD gains 400/80 on every joint. Featherstone
-integrates the drive explicitly, so each 1/60 s physics step is split into ``substeps`` solver steps.
+(scale 0.5 about the default pose) are tracked by a joint PD drive (Newton's joint target ke/kd, Isaac Lab's
+high-PD gains 400/80 on every joint). As in Isaac Lab's high-PD Franka the arm has no gravity (ideal gravity
+compensation, which Franka's own controller provides).
+
+Physics: Newton's SolverMuJoCo by default (mujoco-warp on the GPU, and on Warp's CPU device in the tests), with
+contacts disabled (the arm touches nothing: no collision detection runs) and the PD drive as MuJoCo position
+actuators, whose damping the implicitfast integrator treats implicitly: one solver step per 1/60 s physics step
+is stable and tracks the targets. ``solver="featherstone"`` keeps Newton's SolverFeatherstone, which integrates
+the drive explicitly and so needs 8 solver steps per physics step; it runs one thread per articulation through
+the mass matrix and its Cholesky factorisation serially, and measured only 13,400 env-steps/s at 1024 worlds
+(76 ms per env step) and 49,700 at 4096 (82 ms) on an H100, latency-bound, where ReposeCube's 16-DoF hand with
+contacts on SolverMuJoCo runs 240,000 env-steps/s at 1024 worlds. The arm on SolverMuJoCo: 1.17 M env-steps/s
+at 1024 worlds (0.88 ms per env step), 3.8 M at 4096, on the same H100 (``bench/reach.py`` measures both solvers;
+``bench/results/envs.json``, section ``reach``).
 
 The image shows a plain table, a red disc under the end effector and a blue disc under the goal (both lie flat
 on the table: the top-down projection the ground truth measures). The camera is at a fixed height above the
@@ -38,6 +48,9 @@ FRANKA_ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 #: Heights of the end-effector and goal discs above the table [m]: the end effector's drawn on top, both far
 #: closer to the table than anything the camera could resolve.
 MARKER_LIFT = (2.0e-3, 1.0e-3)
+#: The physics solvers ReachConfig.solver selects, and their solver steps per 1/60 s physics step.
+SOLVERS = ("mujoco", "featherstone")
+DEFAULT_SUBSTEPS = {"mujoco": 1, "featherstone": 8}
 
 
 @dataclass
@@ -132,8 +145,15 @@ class ReachConfig:
     action_scale: float = setting(0.5, "joint target = default pose + action_scale * action [rad]")
     physics_dt: float = setting(1.0 / 60.0, "physics step [s] (Isaac Lab sim.dt)")
     decimation: int = setting(2, "physics steps per environment step (Isaac Lab decimation): 30 Hz control")
-    substeps: int = setting(8, "solver steps per physics step: Featherstone's explicit PD drive needs "
-                               "dt < 2 I / kd, about 1/400 s for the lightest joint at damping 80")
+    solver: str = setting("mujoco", "physics solver: 'mujoco' (Newton's SolverMuJoCo, mujoco-warp; contacts off) "
+                                    "or 'featherstone' (SolverFeatherstone, several times slower on the GPU)")
+    substeps: int | None = setting(None, "solver steps per physics step; None: 1 for mujoco (its implicit "
+                                         "actuator damping is stable at 1/60 s), 8 for featherstone (its "
+                                         "explicit PD drive needs dt < 2 I / kd, about 1/400 s at damping 80)")
+    solver_iterations: int = setting(10, "MuJoCo constraint-solver iterations (only joint limits constrain the "
+                                         "arm: it converges in one or two and stops early)")
+    ls_iterations: int = setting(10, "MuJoCo line-search iterations")
+    njmax: int = setting(16, "MuJoCo constraint rows per world: the 7 joint limits, with room to spare")
     episode_length: int = setting(360, "environment steps per episode: 12 s at 30 Hz, ended by time only")
     goal_resample_steps: int = setting(120, "a new goal every this many steps (4 s)")
     goal_low: tuple[float, float, float] = setting((0.35, -0.2, 0.15), "goal sampling box, low corner [m], "
@@ -193,8 +213,13 @@ class ReachConfig:
 
     def __post_init__(self) -> None:
         check_config(self)
-        for name in ("decimation", "substeps", "goal_resample_steps", "marker_segments"):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        for name in ("decimation", "substeps", "goal_resample_steps", "marker_segments", "solver_iterations",
+                     "ls_iterations", "njmax"):
             value = getattr(self, name)
+            if name == "substeps" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if self.marker_segments < 8:
@@ -226,6 +251,11 @@ class ReachConfig:
         if self.gravity < 0 or not math.isfinite(self.gravity):
             raise ValueError(f"gravity must be a non-negative number, got {self.gravity!r}")
 
+    @property
+    def solver_substeps(self) -> int:
+        """Solver steps per physics step: ``substeps``, or the solver's default when it is None."""
+        return DEFAULT_SUBSTEPS[self.solver] if self.substeps is None else self.substeps
+
 
 class ReachEnv(WarpVecEnv):
     """Franka Reach worlds. Observation (24): joint positions relative to the default pose (7), joint
@@ -239,7 +269,10 @@ class ReachEnv(WarpVecEnv):
     def _build(self) -> None:
         cfg, n = self.cfg, self.num_envs
         gravity = (0.0, 0.0, -float(cfg.gravity))
+        mujoco = cfg.solver == "mujoco"
         robot = newton.ModelBuilder(gravity=gravity)
+        if mujoco:
+            newton.solvers.SolverMuJoCo.register_custom_attributes(robot)
         self.robot = load_robot(robot, cfg.asset, tuple(cfg.arm_joints), cfg.ee_body,
                                 hide_shapes=not cfg.show_robot)
         lower = np.asarray(robot.joint_limit_lower, dtype=np.float64)[self.robot.arm_dofs]
@@ -251,13 +284,27 @@ class ReachEnv(WarpVecEnv):
         for i, (coord, dof) in enumerate(zip(self.robot.arm_coords, self.robot.arm_dofs)):
             robot.joint_target_ke[dof] = float(cfg.stiffness[i])
             robot.joint_target_kd[dof] = float(cfg.damping[i])
+            # SolverMuJoCo makes position actuators of POSITION-mode joints (Featherstone drives every joint).
+            robot.joint_target_mode[dof] = int(newton.JointTargetMode.POSITION)
             robot.joint_q[coord] = float(default_q[i])
             robot.joint_target_q[coord] = float(default_q[i])
 
         scene = newton.ModelBuilder(gravity=gravity)
+        if mujoco:
+            newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
         scene.replicate(robot, n)
         self.model = scene.finalize(device=self.wp_device)
-        self.solver = newton.solvers.SolverFeatherstone(self.model)
+        if self.model.articulation_count != n:
+            raise ValueError(f"robot asset {cfg.asset} must be one articulation (the FK mask is per world), got "
+                             f"{self.model.articulation_count // n} per world")
+        if mujoco:
+            # The arm touches nothing: contacts off, so no collision detection runs even for an asset with
+            # collision geoms (saft-warp's Panda has visual geoms only). nconmax=1: no contact slots are used.
+            self.solver = newton.solvers.SolverMuJoCo(
+                self.model, iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations, njmax=cfg.njmax,
+                nconmax=1, disable_contacts=True)
+        else:
+            self.solver = newton.solvers.SolverFeatherstone(self.model)
         self.state = self.model.state()
         self._state_next = self.model.state()
         self.control = self.model.control()
@@ -286,13 +333,13 @@ class ReachEnv(WarpVecEnv):
         self._arm_coords_t = torch.as_tensor(self.robot.arm_coords, dtype=torch.long, device=self.device)
         self._arm_dofs_t = torch.as_tensor(self.robot.arm_dofs, dtype=torch.long, device=self.device)
         if self._use_graph:
-            # Featherstone allocates its scratch buffers on its first step: do that outside any capture.
+            # Both solvers set up device buffers on their first step: do that outside any capture.
             scratch_in, scratch_out = self.model.state(), self.model.state()
             self.solver.step(scratch_in, scratch_out, self.control, None, self._solver_dt)
 
     @property
     def _solver_dt(self) -> float:
-        return self.cfg.physics_dt / self.cfg.substeps
+        return self.cfg.physics_dt / self.cfg.solver_substeps
 
     def _launch(self, mode: Mode, obs: wp.array) -> None:
         cfg, n, robot = self.cfg, self.num_envs, self.robot
@@ -303,7 +350,7 @@ class ReachEnv(WarpVecEnv):
                               self._arm_coords, coords],
                       outputs=[self._last_action, self.control.joint_target_q])
             current, following = self.state, self._state_next
-            for _ in range(cfg.decimation * cfg.substeps):
+            for _ in range(cfg.decimation * cfg.solver_substeps):
                 self.solver.step(current, following, self.control, None, self._solver_dt)
                 current, following = following, current
             if current is not self.state:
