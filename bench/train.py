@@ -61,7 +61,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--quick", action="store_true", help="tiny sizes on any device (to check the script)")
-    parser.add_argument("--gt-iterations", type=int, default=150, help="PPO iterations of the ground-truth run")
+    parser.add_argument("--gt-iterations", type=int, default=500, help="PPO iterations of the ground-truth run")
+    parser.add_argument("--gt-args", default="", help="more flags of the ground-truth run, e.g. '--ppo-epochs 5'")
+    parser.add_argument("--gt-only", action="store_true", help="only the ground-truth curve (no speed runs)")
     parser.add_argument("--speed-iterations", type=int, default=6, help="iterations of each VLM-reward run")
     parser.add_argument("--num-envs", type=int, default=1024)
     parser.add_argument("--vlm", default="ViT-B-16:random", help="reward model of the speed runs")
@@ -77,21 +79,28 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as log_dir:
         # 1. the ground-truth curve
         t0 = time.perf_counter()
-        gt_rows = run([*common, "--method", "gt", "--iterations", str(3 if quick else args.gt_iterations)],
-                      log_dir, "gt")
+        gt_settings = ["--method", "gt", "--iterations", str(3 if quick else args.gt_iterations), *args.gt_args.split()]
+        gt_rows = run([*common, *gt_settings], log_dir, "gt")
         result["gt"] = {
             "wall_s": time.perf_counter() - t0,
             "iteration": [int(r["iteration"]) for r in gt_rows],
             "gt_return": [float(r["gt_return"]) for r in gt_rows],
+            "gt_reward_per_step": [float(r["gt_reward"]) for r in gt_rows],
             "upright_fraction": [float(r.get("Task_upright_fraction", "nan")) for r in gt_rows],
             "env_steps_per_s": [float(r["env_steps_per_s"]) for r in gt_rows],
         }
         tail = gt_rows[-10:]
         result["gt"]["final_upright_fraction"] = statistics.mean(float(r["Task_upright_fraction"]) for r in tail)
+        result["gt"]["final_gt_reward_per_step"] = statistics.mean(float(r["gt_reward"]) for r in tail)
+        result["gt"]["settings"] = gt_settings
         finished = [float(r["gt_return"]) for r in tail if r["gt_return"] != "nan"]
         result["gt"]["final_gt_return"] = statistics.mean(finished) if finished else float("nan")
         print(f"gt: final return {result['gt']['final_gt_return']:.2f}, upright "
               f"{result['gt']['final_upright_fraction']:.3f} after {len(gt_rows)} iterations", flush=True)
+        if args.gt_only:
+            out = write_results(result, "train_cartpole", args.out, quick)
+            print(f"wrote {out}" if out else "", flush=True)
+            return
         # 2. speed of base and saft-cal
         size = 32 if quick else 224
         result["reward_path_images_per_s"] = reward_path_images_per_s(vlm, args.device, envs_n, size,
