@@ -81,6 +81,8 @@ class TrainConfig:
     ppo_epochs: int = _arg(1, "PPO epochs per iteration (the paper's RSL-RL setting)")
     ppo_minibatches: int = _arg(1, "PPO mini-batches per epoch")
     entropy_coef: float = _arg(0.0, "PPO entropy bonus")
+    reward_scale: float = _arg(1.0, "factor on the reward PPO trains on (the logged rewards stay unscaled); "
+                                    "CartPole's gt runs -10..-200 per step")
     hidden: str = _arg("256,256,256", "actor and critic MLP hidden sizes")
     log_dir: str = _arg("runs", "folder that holds the run folders")
     run_name: str | None = _arg(None, "run folder name (default: task_method_seed_timestamp)")
@@ -134,6 +136,8 @@ def parse_config(argv: list[str] | None, parser: argparse.ArgumentParser) -> Tra
         parser.error(f"--alpha must lie in [0, 1], got {cfg.alpha}")
     if cfg.lr <= 0 or cfg.ppo_lr <= 0:
         parser.error("learning rates must be positive")
+    if not (cfg.reward_scale > 0 and math.isfinite(cfg.reward_scale)):
+        parser.error(f"--reward-scale must be a positive number, got {cfg.reward_scale}")
     try:
         [int(h) for h in cfg.hidden.split(",")]
     except ValueError:
@@ -290,9 +294,11 @@ class VLMRewardEnv:
     for ``gt`` (it is the reward) and ``pbrl`` (the synthetic oracle labels pairs from it, as in the paper).
     """
 
-    def __init__(self, env: Any, method: str, reward_model: Any | None, sampler: Any | None, positives: Any | None):
+    def __init__(self, env: Any, method: str, reward_model: Any | None, sampler: Any | None, positives: Any | None,
+                 reward_scale: float = 1.0):
         self.env = env
         self.method = method
+        self.reward_scale = float(reward_scale)
         self.reward_model = reward_model
         self.sampler = sampler
         self.positives = positives  # augment.Plan for reward averaging
@@ -345,6 +351,8 @@ class VLMRewardEnv:
                 view = self.env.render(camera="opposite").pixels if self.sampler.cfg.view_negative else None
                 self.sampler.observe(pixels, states=states, gt=gt if needs_gt else None, view=view)
         self.stats.add(gt, vlm, dones, extras.get("log", {}))
+        if self.reward_scale != 1.0:
+            rewards = rewards * self.reward_scale
         return obs, rewards, dones, extras
 
 
@@ -602,7 +610,7 @@ class Trainer:
             from saft_warp import augment
 
             positives = augment.Plan(self.task_cfg.positives)
-        self.wrapped = VLMRewardEnv(self.env, m, self.reward_model, self.sampler, positives)
+        self.wrapped = VLMRewardEnv(self.env, m, self.reward_model, self.sampler, positives, cfg.reward_scale)
 
         from rsl_rl.runners import OnPolicyRunner
 

@@ -178,6 +178,7 @@ def test_first_line_names_the_reward_model(tmp_path, capsys):
         (["--resume", "/nonexistent/run"], "no such checkpoint"),
         (["--vlm-checkpoint", "/nonexistent/weights.pt"], "no such file"),
         (["--vlm", "no-such-backbone", "--iterations", "0"], "no-such-backbone"),
+        (["--reward-scale", "0"], "--reward-scale must be a positive number"),
     ],
 )
 def test_bad_input_is_a_one_line_error_with_status_2(tmp_path, capsys, argv, message):
@@ -186,6 +187,20 @@ def test_bad_input_is_a_one_line_error_with_status_2(tmp_path, capsys, argv, mes
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1]
+
+
+def test_reward_scale_scales_what_ppo_trains_on_and_not_the_logs():
+    from saft_warp import envs
+
+    env = envs.make("cartpole", 4, device="cpu", seed=3)
+    wrapped = train.VLMRewardEnv(env, "gt", None, None, None, reward_scale=0.01)
+    env.reset()
+    actions = torch.full((4, 1), 2.0)
+    _, rewards, _, _ = wrapped.step(actions)
+    gt = env.gt_reward().clone()
+    assert gt.abs().sum() > 0
+    torch.testing.assert_close(rewards, 0.01 * gt)
+    assert float(wrapped.stats.sum_gt) == pytest.approx(float(gt.double().sum()))  # logged unscaled
 
 
 def test_log_dir_that_is_a_file_is_refused(tmp_path, capsys):
