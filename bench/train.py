@@ -19,6 +19,7 @@ from results_file import write_results
 import argparse
 import csv
 import json
+import platform
 import statistics
 import sys
 import tempfile
@@ -28,6 +29,12 @@ from pathlib import Path
 import torch
 
 from saft_warp import train
+
+
+# Isaac Lab's cartpole PPO (gamma 0.99, 5 epochs x 4 mini-batches, entropy 0.005) with -omega^2 scaled to unit
+# size: with these the pole balances (on the CPU at 64 worlds, upright from iteration ~220); with the paper's rsl-rl
+# defaults (1 epoch, 1 mini-batch, gamma 0.998, unscaled) 300 iterations at 1024 worlds did not balance.
+GT_ARGS = "--reward-scale 0.01 --gamma 0.99 --ppo-epochs 5 --ppo-minibatches 4 --entropy-coef 0.005"
 
 
 def run(argv: list[str], log_dir: str, name: str) -> list[dict]:
@@ -62,7 +69,8 @@ def main() -> None:
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--quick", action="store_true", help="tiny sizes on any device (to check the script)")
     parser.add_argument("--gt-iterations", type=int, default=500, help="PPO iterations of the ground-truth run")
-    parser.add_argument("--gt-args", default="", help="more flags of the ground-truth run, e.g. '--ppo-epochs 5'")
+    parser.add_argument("--gt-args", default=GT_ARGS, help="more flags of the ground-truth run (default: Isaac Lab's "
+                        "cartpole PPO and the reward scaled to unit size; '' for the paper's rsl-rl defaults)")
     parser.add_argument("--gt-only", action="store_true", help="only the ground-truth curve (no speed runs)")
     parser.add_argument("--speed-iterations", type=int, default=6, help="iterations of each VLM-reward run")
     parser.add_argument("--num-envs", type=int, default=1024)
@@ -74,7 +82,8 @@ def main() -> None:
     vlm = "tiny-random" if quick else args.vlm
     common = ["--task", "cartpole", "--device", args.device, "--num-envs", str(envs_n), "--epic-interval", "0",
               "--save-interval", "100000"]
-    result: dict = {"gpu": torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu",
+    cpu = f"none (CPU: {platform.processor() or platform.machine()})"
+    result: dict = {"gpu": torch.cuda.get_device_name(0) if args.device.startswith("cuda") else cpu,
                     "torch": torch.__version__, "num_envs": envs_n, "vlm": vlm, "date": time.strftime("%Y-%m-%d")}
     with tempfile.TemporaryDirectory() as log_dir:
         # 1. the ground-truth curve

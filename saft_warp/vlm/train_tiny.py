@@ -89,8 +89,8 @@ class TinyTrainConfig:
     out: str = _arg(str(default_weights_file()), "weights file to write (fp16 safetensors); <out>.json beside it")
     snapshots: str = _arg("", "comma-separated fractions of the training budget (e.g. 0.25,0.5) at which the weights "
                               "are also written (<out>-<pct>pct.safetensors) and evaluated")
-    keep: str = _arg("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, the "
-                              "one with the most tasks at zero-shot EPIC within [0.2, 0.45]; the later one on ties)")
+    keep: str = _arg("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, "
+                              "the one with the most tasks at zero-shot EPIC within [0.2, 0.45]; the later on ties)")
     quick: bool = _arg(False, "a pipeline check: tiny data, 3 steps, small evaluation")
     quiet: bool = _arg(False, "no progress bar")
 
