@@ -309,6 +309,7 @@ class VLMRewardEnv:
         self.device = env.device
         self.cfg = env.cfg
         self._aug_buffer: torch.Tensor | None = None
+        self._no_vlm: torch.Tensor | None = None  # the VLM reward logged for gt runs: zeros
 
     # rsl-rl reads and writes the episode counter through the wrapper
     @property
@@ -340,7 +341,9 @@ class VLMRewardEnv:
         obs, gt, dones, extras = self.env.step(actions)
         if self.method == "gt":
             rewards = gt
-            vlm = torch.zeros_like(gt)
+            if self._no_vlm is None:  # made once: nothing is allocated per step
+                self._no_vlm = torch.zeros_like(gt)
+            vlm = self._no_vlm
         else:
             pixels, vlm = self.vlm_reward()
             rewards = vlm
