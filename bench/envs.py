@@ -25,6 +25,7 @@ SensorCamera cannot draw, so it gets ``env_physics``, ``env_render`` and ``rende
 from __future__ import annotations
 
 from results_file import write_results
+from timing import env_steps_per_s
 import argparse
 import gc
 import platform
@@ -35,23 +36,6 @@ import torch
 import warp as wp
 
 import saft_warp.envs as envs
-
-
-def env_steps_per_s(step, device, worlds: int, min_time: float, min_steps: int) -> tuple[float, int]:
-    """Run ``step`` twice to warm up (captures happen there), then time batches until both minimums are met."""
-    step()
-    step()
-    wp.synchronize_device(device)
-    steps, batch = 0, max(1, min_steps // 4)
-    t0 = time.perf_counter()
-    while True:
-        for _ in range(batch):
-            step()
-        steps += batch
-        wp.synchronize_device(device)
-        elapsed = time.perf_counter() - t0
-        if elapsed >= min_time and steps >= min_steps:
-            return worlds * steps / elapsed, steps
 
 
 def capture(frame, device):

@@ -24,6 +24,7 @@ warm-up; every loop replays CUDA graphs where SolverMuJoCo allows it, which ``gr
 from __future__ import annotations
 
 from results_file import write_results
+from timing import env_steps_per_s
 import argparse
 import gc
 import pathlib
@@ -34,24 +35,6 @@ import torch
 import warp as wp
 
 from saft_warp import envs
-
-
-def env_steps_per_s(step, device, worlds: int, min_time: float, min_steps: int) -> tuple[float, int]:
-    """Run ``step`` twice to warm up (the first step is eager, the second captures), then time batches until both
-    minimums are met."""
-    step()
-    step()
-    wp.synchronize_device(device)
-    steps, batch = 0, max(1, min_steps // 4)
-    t0 = time.perf_counter()
-    while True:
-        for _ in range(batch):
-            step()
-        steps += batch
-        wp.synchronize_device(device)
-        elapsed = time.perf_counter() - t0
-        if elapsed >= min_time and steps >= min_steps:
-            return worlds * steps / elapsed, steps
 
 
 def make_env(worlds: int, size: int, device: str, graph: bool) -> envs.WarpVecEnv:

@@ -16,8 +16,12 @@ def write_results(report: dict, name: str, out: str | None, quick: bool) -> path
         return None
     path = pathlib.Path(out or pathlib.Path(__file__).resolve().parent / "results" / f"{name}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
+    return _write_json(path, report)
+
+
+def _write_json(path: pathlib.Path, data: dict) -> pathlib.Path:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
     os.replace(tmp, path)
     return path
 
@@ -28,10 +32,7 @@ def merge_section(path: str | os.PathLike, section: str, report: dict) -> pathli
     path = pathlib.Path(path)
     data = json.loads(path.read_text()) if path.exists() else {}
     data[section] = report
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
-    return path
+    return _write_json(path, data)
 
 
 if __name__ == "__main__":
