@@ -241,7 +241,7 @@ class WarpVecEnv(VecEnv):
             raise ValueError(f"env state does not match this environment: differing buffers "
                              f"{sorted(set(saved) ^ set(mine))}")
         for name, array in mine.items():
-            if tuple(saved[name].shape) != tuple(array.numpy().shape):
+            if tuple(saved[name].shape) != tuple(wp.to_torch(array).shape):  # a view: no copy to the host
                 raise ValueError(f"env state buffer {name}: shape {saved[name].shape}, expected {array.shape}")
             array.assign(saved[name])
         self._current = int(state["current"])
