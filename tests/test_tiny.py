@@ -20,7 +20,7 @@ from saft_warp.vlm.tiny import (
     load_tiny,
     save_weights,
 )
-from saft_warp.vlm.train_tiny import TinyTrainConfig, check_config, train
+from saft_warp.vlm.train_tiny import TinyTrainConfig, check_config, render_task, train
 
 TASKS = ("cartpole", "mountaincar", "reach", "repose")
 SWEEP = 24
@@ -247,6 +247,17 @@ def test_drawn_captions_belong_to_their_group():
 
 
 # -- the training script --------------------------------------------------------------------------------------------
+
+
+def test_repose_data_is_half_cube_alone_whatever_the_world_count():
+    # With as many worlds as frames per look, one draw fills a look: the cube-alone half (the evaluation's view)
+    # must still get its share. Cube-alone frames are mostly background; the hand covers most of the top view.
+    vocab = CaptionVocabulary(["repose"])
+    for count, variants in ((16, 1), (24, 2)):
+        data = render_task("repose", count, variants, 32, 0.0, "cpu", vocab, seed=0)
+        background = torch.tensor([round(c * 255) for c in envs.task_config("repose").background])
+        share = ((data.rgb.int() - background).abs().amax(-1) <= 2).float().mean((1, 2))
+        assert int((share > 0.5).sum()) == count // 2, share
 
 
 def test_train_tiny_quick_writes_weights_that_load(tmp_path):

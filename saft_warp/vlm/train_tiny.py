@@ -316,16 +316,18 @@ def render_task(task: str, count: int, variants: int, image_size: int, strength:
                 return scene.render(quats).rgb, repose_groups(quats, noise=1.0, generator=gen)
 
             sources.append(from_cube)
-        target = min(count, filled + per_variant)
-        while filled < target:
-            for draw in sources:
+        # Each source gets an equal share of the variant's frames, whatever the world count (with one draw per
+        # variant, taking turns would leave the cube-alone source out).
+        todo = min(count, filled + per_variant) - filled
+        for i, draw in enumerate(sources):
+            share = todo // len(sources) + (i < todo % len(sources))
+            while share > 0:
                 frames, frame_groups = draw()
-                k = min(worlds, target - filled)
+                k = min(worlds, share)
                 rgb[filled:filled + k] = frames[:k]
                 groups[filled:filled + k] = frame_groups[:k]
                 filled += k
-                if filled >= target:
-                    break
+                share -= k
     return TaskData(rgb, groups)
 
 
