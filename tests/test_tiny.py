@@ -203,11 +203,11 @@ def test_reach_captions_grade_distance_and_direction_as_the_image_shows_them():
     env = envs.make("reach", 4, device="cpu", image_size=(64, 64))
     state = env.state_vector().clone()
     ee = env.ee_position().clone()
-    offsets = torch.tensor([[0.0, 0.0], [0.2, 0.0], [0.0, 0.1], [1.0, 0.0]])  # world x, y
+    offsets = torch.tensor([[0.0, 0.0], [0.3, 0.0], [0.0, 0.1], [1.0, 0.0]])  # world x, y
     state[:, 14:16] = ee[:, :2] + offsets
     env.set_state(state)
     names = [describer.group_names[g] for g in describer.groups(env).tolist()]
-    assert names == ["together", "apart/above", "close/left of", "out-of-view"]
+    assert names == ["together", "far apart/above", "close/left of", "out-of-view"]
     rgb = env.render().rgb
     blue = tuple(int(255 * c) for c in env.cfg.goal_color)
     red = tuple(int(255 * c) for c in env.cfg.ee_color)
@@ -286,8 +286,12 @@ def test_train_tiny_snapshots_are_scored_and_keep_aim_picks_the_most_tasks_in_ra
     assert [c["steps"] for c in candidates] == [2, 3]  # the quick run's 3 steps, the snapshot half-way
     for c in candidates:  # the count is of EPIC values within the aim, written out here
         assert c["tasks_in_aim"] == sum(0.2 <= row["epic"] <= 0.45 for row in c["zero_shot"].values())
-    best = max(c["tasks_in_aim"] for c in candidates)
-    chosen = [c for c in candidates if c["tasks_in_aim"] == best][-1]  # the later one on ties
+    def score(c):  # tasks inside [0.2, 0.45], then the others' summed distance to it
+        outside = sum(max(0.2 - r["epic"], r["epic"] - 0.45, 0.0) for r in c["zero_shot"].values())
+        return c["tasks_in_aim"], -round(outside, 6)
+
+    best = max(score(c) for c in candidates)
+    chosen = [c for c in candidates if score(c) == best][-1]  # the later one on ties
     assert report["zero_shot"] == chosen["zero_shot"] and report["training"]["steps"] == chosen["steps"]
     kept = load_backbone("saft-tiny", checkpoint=out)
     from_chosen = load_backbone("saft-tiny", checkpoint=chosen["weights"])

@@ -177,18 +177,20 @@ def mountaincar_captions(goal: str, baseline: str) -> TaskCaptions:
 # ---------------------------------------------------------------------------------------------------------------
 # Reach: distance of the red (end effector) and blue (goal) markers, and where the blue one lies in the image
 # ---------------------------------------------------------------------------------------------------------------
-_REACH_EDGES = (0.025, 0.07, 0.15, 0.26)
+# Three coarse grades, so that the text side knows the distance only roughly: a reward that were exact on the
+# grades (each grade's mean ground truth) scores EPIC 0.23 on the zero-shot evaluation set (five grades: 0.13,
+# better than the model should be; see assets/vlm/README.md).
+_REACH_EDGES = (0.05, 0.2)
 _REACH_NOISE = 0.12  # relative noise on the distance
 
 
 def reach_captions(goal: str, baseline: str) -> TaskCaptions:
-    """Groups: together, touching, then close / apart / far apart x four directions, and out of view."""
+    """Groups: together, then close / far apart x four directions, and out of view."""
     groups = [
         ("together", (goal, goal, goal, "the red object is on top of the blue object",
-                      "red and blue overlap in the same spot")),
-        ("touching", ("the red and blue objects almost touch", "the blue object is right next to the red one")),
+                      "red and blue overlap in the same spot", "the red and blue objects touch")),
     ]
-    for grade, word in ((2, "close"), (3, "apart"), (4, "far apart")):
+    for grade, word in ((1, "close"), (2, "far apart")):
         for direction in DIRECTIONS:
             groups.append((f"{word}/{direction}", (
                 f"the red and blue objects are {word}",
@@ -210,7 +212,7 @@ def reach_captions(goal: str, baseline: str) -> TaskCaptions:
         g = torch.bucketize(d * (1.0 + _noise(d, _REACH_NOISE * noise, generator)), _edges(_REACH_EDGES, d))
         vertical = up.abs() >= right.abs()
         direction = torch.where(vertical, torch.where(up > 0, 0, 1), torch.where(right < 0, 2, 3))
-        group = torch.where(g < 2, g, 2 + (g - 2) * 4 + direction)
+        group = torch.where(g < 1, g, 1 + (g - 1) * 4 + direction)
         return torch.where(visible, group, len(names) - 1)
 
     return TaskCaptions("reach", names, captions, "marker distance d [m]", grade)

@@ -90,7 +90,8 @@ class TinyTrainConfig:
     snapshots: str = _arg("", "comma-separated fractions of the training budget (e.g. 0.25,0.5) at which the weights "
                               "are also written (<out>-<pct>pct.safetensors) and evaluated")
     keep: str = _arg("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, "
-                              "the one with the most tasks at zero-shot EPIC within [0.2, 0.45]; the later on ties)")
+                              "the one with the most tasks at zero-shot EPIC within [0.2, 0.45], then the least "
+                              "summed distance of the others to that range; the later on ties)")
     quick: bool = _arg(False, "a pipeline check: tiny data, 3 steps, small evaluation")
     quiet: bool = _arg(False, "no progress bar")
 
@@ -106,6 +107,19 @@ class TinyTrainConfig:
 
 AIM = (0.2, 0.45)
 """Zero-shot EPIC the embedded model aims for: informative but imperfect, as the paper's CLIP models are."""
+
+
+def aim_score(zero_shot: dict[str, dict]) -> tuple[int, float]:
+    """How well per-task zero-shot figures meet :data:`AIM`, larger is better: (tasks with EPIC within it, minus
+    the summed distance of the other tasks' EPIC to it). NaN counts as outside by 1."""
+    inside, outside = 0, 0.0
+    for row in zero_shot.values():
+        epic = row["epic"]
+        if AIM[0] <= epic <= AIM[1]:
+            inside += 1
+        else:
+            outside += max(AIM[0] - epic, epic - AIM[1]) if math.isfinite(epic) else 1.0
+    return inside, -round(outside, 6)
 
 
 QUICK = {"batch": 16, "images_per_task": 32, "variants": 2, "steps": 3, "eval_states": 32, "sweep_states": 8,
@@ -515,7 +529,7 @@ def train(cfg: TinyTrainConfig) -> dict:
                                                                        evaluation.items()), flush=True)
     chosen = scored[-1]
     if cfg.keep == "aim":
-        chosen = max(reversed(scored), key=lambda c: c["tasks_in_aim"])  # max keeps the first: the later on ties
+        chosen = max(reversed(scored), key=lambda c: aim_score(c["zero_shot"]))  # max keeps the first: the later
         if chosen is not scored[-1]:
             tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
             shutil.copyfile(chosen["weights"], tmp)
