@@ -275,6 +275,20 @@ def test_train_tiny_quick_writes_weights_that_load(tmp_path):
     assert backbone.image_size == (64, 64) and backbone.weights == str(out)
 
 
+def test_aim_score_counts_tasks_in_range_then_the_distance_outside():
+    from saft_warp.vlm.train_tiny import aim_score
+
+    def rows(*epics):
+        return {f"t{i}": {"epic": e} for i, e in enumerate(epics)}
+
+    assert aim_score(rows(0.2, 0.45, 0.3)) == (3, 0.0)  # the range's ends are inside
+    assert aim_score(rows(0.1, 0.5, 0.3)) == (1, pytest.approx(-(0.1 + 0.05)))
+    assert aim_score(rows(float("nan"), 0.3)) == (1, -1.0)
+    # more tasks inside wins over closeness; closeness breaks ties
+    assert aim_score(rows(0.3, 0.3, 0.9)) > aim_score(rows(0.3, 0.19, 0.46))
+    assert aim_score(rows(0.3, 0.46)) > aim_score(rows(0.3, 0.6))
+
+
 def test_train_tiny_snapshots_are_scored_and_keep_aim_picks_the_most_tasks_in_range(tmp_path):
     out = tmp_path / "tiny.safetensors"
     report = train(TinyTrainConfig(tasks="cartpole,mountaincar", device="cpu", quick=True, out=str(out), quiet=True,
@@ -297,6 +311,41 @@ def test_train_tiny_snapshots_are_scored_and_keep_aim_picks_the_most_tasks_in_ra
     from_chosen = load_backbone("saft-tiny", checkpoint=chosen["weights"])
     for a, b in zip(kept.model.state_dict().values(), from_chosen.model.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_tiny_pick_installs_the_best_scored_file_with_its_report(tmp_path, monkeypatch):
+    import importlib.util
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    monkeypatch.syspath_prepend(str(bench))
+    spec = importlib.util.spec_from_file_location("tiny_pick", bench / "tiny_pick.py")
+    tiny_pick = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tiny_pick)
+
+    run = tmp_path / "run" / "saft-tiny.safetensors"
+    train(TinyTrainConfig(tasks="cartpole,mountaincar", device="cpu", quick=True, out=str(run), quiet=True,
+                          snapshots="0.5"))
+    files = [str(run.with_name("saft-tiny-50pct.safetensors")), str(run)]
+    dest, out = tmp_path / "dest", tmp_path / "pick.json"
+    assert tiny_pick.main([*files, "--dest", str(dest), "--out", str(out), "--eval-states", "32",
+                           "--sweep-states", "4"]) == 0
+    picked = json.loads(out.read_text())
+    candidates = picked["candidates"]
+    assert [c["weights"] for c in candidates] == files and [c["steps"] for c in candidates] == [2, 3]
+
+    def score(c):  # written out: tasks inside [0.2, 0.45], then the others' summed distance to it
+        outside = sum(max(0.2 - r["epic"], r["epic"] - 0.45, 0.0) for r in c["zero_shot"].values())
+        return c["tasks_in_aim"], -round(outside, 6)
+
+    best = [c for c in candidates if score(c) == max(score(c) for c in candidates)][-1]
+    assert picked["picked"] == best["weights"]
+    report = json.loads((dest / "saft-tiny.json").read_text())
+    assert report["zero_shot"] == best["zero_shot"] and report["training"]["steps"] == best["steps"]
+    assert (dest / "saft-tiny.safetensors").read_bytes() == Path(best["weights"]).read_bytes()
+    with pytest.raises(SystemExit) as exit_info:
+        tiny_pick.main([str(out), "--dest", str(dest), "--out", str(out)])  # a JSON file is no weights file
+    assert exit_info.value.code == 2
 
 
 # -- bad input -----------------------------------------------------------------------------------------------------
