@@ -1,6 +1,6 @@
 """Train ``saft-tiny``, the project's own small CLIP, contrastively on renders of its tasks.
 
-    python -m saft_warp.vlm.train_tiny --device cuda:0 --minutes 5            # the shipped model (GPU)
+    python -m saft_warp.vlm.train_tiny --device cuda:0 --minutes 5            # on a GPU (recipes: assets/vlm/README.md)
     python -m saft_warp.vlm.train_tiny --device cpu --quick --out /tmp/t.safetensors   # pipeline check
 
 Self-contained and on the device from start to end:
