@@ -24,7 +24,14 @@ from pathlib import Path
 from results_file import write_results
 
 from saft_warp.vlm.tiny import read_weights
-from saft_warp.vlm.train_tiny import AIM, DEFAULT_TASKS, _cpu_name, aim_score, evaluate, resolve_device
+from saft_warp.vlm.train_tiny import (
+    AIM,
+    DEFAULT_TASKS,
+    _cpu_name,
+    aim_score,
+    evaluate,
+    resolve_device,
+)
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
@@ -91,9 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         "evaluated_on": device if device != "cpu" else _cpu_name(),
         "candidates": [{k: v for k, v in c.items() if k not in ("training", "config", "score")} for c in scored],
     }
-    tmp = dest / f".saft-tiny.json.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, dest / "saft-tiny.json")
+    write_results(report, "saft-tiny", str(dest / "saft-tiny.json"), quick=False)
     write_results({"aim": list(AIM), "picked": chosen["weights"], "evaluated_on": report["evaluated_on"],
                    "candidates": report["candidates"]}, "saft_tiny_pick", args.out, quick=False)
     print(f"picked {chosen['weights']} -> {dest / 'saft-tiny.safetensors'}")

@@ -572,38 +572,16 @@ def _cpu_name() -> str:
 # ---------------------------------------------------------------------------------------------------------------
 # Zero-shot evaluation
 # ---------------------------------------------------------------------------------------------------------------
-def _consistent(env: Any, dones: torch.Tensor) -> torch.Tensor:
-    # A reset world shows its new episode while its reward was the old one's; Reach's reward predates a new goal.
-    ok = dones == 0
-    resample = getattr(env.cfg, "goal_resample_steps", None)
-    if resample:
-        ok &= env.episode_length_buf % int(resample) != 0
-    return ok
-
-
-@torch.no_grad()
 def rollout_states(env: Any, policy: Callable[[Any], torch.Tensor], count: int, seed: int,
                    horizon: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``count`` (state, ground truth) pairs drawn uniformly from a rollout of ``policy`` over ``horizon`` steps
-    (default: one episode, at most 1000 steps), leaving out worlds whose reward does not describe their state."""
+    """``count`` (state, ground truth) pairs on the env's device, drawn uniformly from a rollout of ``policy(env)``
+    over ``horizon`` steps (default: one episode, at most 1000 steps), leaving out worlds whose reward does not
+    describe their state: ``saft_warp.eval.sets.collect`` with a policy that reads the env."""
+    from saft_warp.eval.sets import collect
+
     horizon = horizon or min(env.max_episode_length, 1000)
-    n = env.num_envs
-    states = torch.empty((horizon, n, env.state_dim), device=env.device)
-    rewards = torch.empty((horizon, n), device=env.device)
-    valid = torch.empty((horizon, n), dtype=torch.bool, device=env.device)
-    env.reset(seed=seed)
-    for t in range(horizon):
-        _, gt, dones, _ = env.step(policy(env))
-        states[t].copy_(env.state_vector())
-        rewards[t].copy_(gt)
-        valid[t].copy_(_consistent(env, dones))
-    index = valid.flatten().nonzero().squeeze(1)
-    if index.numel() < count:
-        raise ValueError(f"{index.numel()} usable states in {horizon} steps of {n} worlds, {count} wanted")
-    gen = torch.Generator(device=env.device)
-    gen.manual_seed(seed)
-    pick = index[torch.randperm(index.numel(), generator=gen, device=env.device)[:count]]
-    return states.flatten(0, 1)[pick].clone(), rewards.flatten()[pick].clone()
+    states, rewards = collect(env, lambda obs: policy(env), count, horizon, seed)
+    return states.to(env.device), rewards.to(env.device)
 
 
 def random_policy(seed: int) -> Callable[[Any], torch.Tensor]:
