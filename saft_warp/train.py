@@ -19,8 +19,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import io
 import dataclasses
+import io
 import json
 import math
 import os
@@ -28,7 +28,7 @@ import random
 import signal
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,13 +36,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from saft_warp.settings import add_flags, setting
+
 METHODS = ("gt", "base", "gbr", "saft-cal", "saft-rlr", "saft-cal-rlr", "pbrl", "averaging")
 TASKS = ("cartpole", "mountaincar", "reach", "repose")
-
-
-def _arg(default: Any, help: str, **kw: Any) -> Any:
-    """A dataclass field that carries its one-line help for the command line."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -52,50 +49,50 @@ def _arg(default: Any, help: str, **kw: Any) -> Any:
 class TrainConfig:
     """Everything a run needs. ``None`` means: the task's default from the paper's tables."""
 
-    task: str = _arg("cartpole", "task to train on", choices=TASKS)
-    method: str = _arg("saft-cal", "reward: gt (ground truth), base (frozen VLM), gbr (goal-baseline "
-                       "regularised), saft-* (LoRA updated online), pbrl (preferences), averaging", choices=METHODS)
-    num_envs: int | None = _arg(None, "parallel worlds (default: the paper's per task)")
-    iterations: int = _arg(200, "PPO iterations (one rollout and one policy update each)")
-    rollout_steps: int | None = _arg(None, "steps per world per rollout (default: the paper's per task)")
-    seed: int = _arg(0, "random seed (environment, policy, adapters, sampling)")
-    device: str = _arg("auto", "torch/Warp device: cuda:0, cpu, or auto (CUDA when present)")
-    vlm: str = _arg("auto", "reward model: an open_clip name[:pretrained tag], 'tiny-random', or 'auto' "
-                    "(LAION ViT-B-16 when its weights are on disk)")
-    vlm_checkpoint: str | None = _arg(None, "local open_clip checkpoint file or directory for --vlm")
-    alpha: float | None = _arg(None, "goal-baseline regularisation strength (default 0.5 for gbr, else 0)")
-    pretrain_updates: int | None = _arg(None, "adapter regression updates to the scaled ground truth before "
-                                        "training (the paper's operating point; default: the task's)")
-    pretrain_batch: int = _arg(32, "frames per pretraining update")
-    lr: float = _arg(1e-6, "Adam learning rate of the LoRA adapters")
-    beta: float = _arg(0.5, "CAL weight of the positive spread against the negative spread")
-    cal_samples: int = _arg(64, "CAL anchor frames kept per rollout (each scored with its augmentations)")
-    rlr_windows: int = _arg(2, "worlds whose window of consecutive frames RLR uses per rollout")
-    rlr_window: int | None = _arg(None, "RLR window length in steps (default: the task's)")
-    pbrl_pairs: int = _arg(64, "preference pairs (o_t, o_t+1) labelled by the oracle per rollout")
-    update_batch: int = _arg(128, "images per forward/backward chunk of an adapter update (memory bound)")
-    ppo_lr: float = _arg(1e-3, "PPO learning rate (rsl-rl default, as in the paper)")
-    gamma: float = _arg(0.998, "PPO discount")
-    lam: float = _arg(0.95, "GAE lambda")
-    clip: float = _arg(0.2, "PPO clip range")
-    ppo_epochs: int = _arg(1, "PPO epochs per iteration (the paper's RSL-RL setting)")
-    ppo_minibatches: int = _arg(1, "PPO mini-batches per epoch")
-    entropy_coef: float = _arg(0.0, "PPO entropy bonus")
-    reward_scale: float = _arg(1.0, "factor on the reward PPO trains on (the logged rewards stay unscaled); "
+    task: str = setting("cartpole", "task to train on", choices=TASKS)
+    method: str = setting("saft-cal", "reward: gt (ground truth), base (frozen VLM), gbr (goal-baseline "
+                          "regularised), saft-* (LoRA updated online), pbrl (preferences), averaging", choices=METHODS)
+    num_envs: int | None = setting(None, "parallel worlds (default: the paper's per task)")
+    iterations: int = setting(200, "PPO iterations (one rollout and one policy update each)")
+    rollout_steps: int | None = setting(None, "steps per world per rollout (default: the paper's per task)")
+    seed: int = setting(0, "random seed (environment, policy, adapters, sampling)")
+    device: str = setting("auto", "torch/Warp device: cuda:0, cpu, or auto (CUDA when present)")
+    vlm: str = setting("auto", "reward model: an open_clip name[:pretrained tag], 'tiny-random', or 'auto' "
+                       "(LAION ViT-B-16 when its weights are on disk)")
+    vlm_checkpoint: str | None = setting(None, "local open_clip checkpoint file or directory for --vlm")
+    alpha: float | None = setting(None, "goal-baseline regularisation strength (default 0.5 for gbr, else 0)")
+    pretrain_updates: int | None = setting(None, "adapter regression updates to the scaled ground truth before "
+                                           "training (the paper's operating point; default: the task's)")
+    pretrain_batch: int = setting(32, "frames per pretraining update")
+    lr: float = setting(1e-6, "Adam learning rate of the LoRA adapters")
+    beta: float = setting(0.5, "CAL weight of the positive spread against the negative spread")
+    cal_samples: int = setting(64, "CAL anchor frames kept per rollout (each scored with its augmentations)")
+    rlr_windows: int = setting(2, "worlds whose window of consecutive frames RLR uses per rollout")
+    rlr_window: int | None = setting(None, "RLR window length in steps (default: the task's)")
+    pbrl_pairs: int = setting(64, "preference pairs (o_t, o_t+1) labelled by the oracle per rollout")
+    update_batch: int = setting(128, "images per forward/backward chunk of an adapter update (memory bound)")
+    ppo_lr: float = setting(1e-3, "PPO learning rate (rsl-rl default, as in the paper)")
+    gamma: float = setting(0.998, "PPO discount")
+    lam: float = setting(0.95, "GAE lambda")
+    clip: float = setting(0.2, "PPO clip range")
+    ppo_epochs: int = setting(1, "PPO epochs per iteration (the paper's RSL-RL setting)")
+    ppo_minibatches: int = setting(1, "PPO mini-batches per epoch")
+    entropy_coef: float = setting(0.0, "PPO entropy bonus")
+    reward_scale: float = setting(1.0, "factor on the reward PPO trains on (the logged rewards stay unscaled); "
                                     "CartPole's gt runs -10..-200 per step")
-    hidden: str = _arg("256,256,256", "actor and critic MLP hidden sizes")
-    log_dir: str = _arg("runs", "folder that holds the run folders")
-    run_name: str | None = _arg(None, "run folder name (default: task_method_seed_timestamp)")
-    save_interval: int = _arg(50, "checkpoint every K iterations (and at the end)")
-    epic_interval: int = _arg(10, "EPIC distance on the fixed evaluation set every K iterations (0: never)")
-    epic_states: int = _arg(512, "states in the fixed EPIC evaluation set (random-policy rollout)")
-    resume: str | None = _arg(None, "checkpoint file or run folder to continue exactly where it stopped")
-    video: bool = _arg(False, "write a GIF of a few worlds with the VLM reward drawn over each frame at the end")
-    video_worlds: int = _arg(4, "worlds in the video")
-    video_steps: int = _arg(120, "steps in the video")
-    quiet: bool = _arg(False, "no progress bar")
-    distributed: bool = _arg(False, "one run over the processes torchrun starts (gloo on the CPU, NCCL on CUDA): "
-                             "--num-envs is the total, split evenly over the ranks; rank 0 alone writes files")
+    hidden: str = setting("256,256,256", "actor and critic MLP hidden sizes")
+    log_dir: str = setting("runs", "folder that holds the run folders")
+    run_name: str | None = setting(None, "run folder name (default: task_method_seed_timestamp)")
+    save_interval: int = setting(50, "checkpoint every K iterations (and at the end)")
+    epic_interval: int = setting(10, "EPIC distance on the fixed evaluation set every K iterations (0: never)")
+    epic_states: int = setting(512, "states in the fixed EPIC evaluation set (random-policy rollout)")
+    resume: str | None = setting(None, "checkpoint file or run folder to continue exactly where it stopped")
+    video: bool = setting(False, "write a GIF of a few worlds with the VLM reward drawn over each frame at the end")
+    video_worlds: int = setting(4, "worlds in the video")
+    video_steps: int = setting(120, "steps in the video")
+    quiet: bool = setting(False, "no progress bar")
+    distributed: bool = setting(False, "one run over the processes torchrun starts (gloo on the CPU, NCCL on CUDA): "
+                                "--num-envs is the total, split evenly over the ranks; rank 0 alone writes files")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,16 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="PPO on a VLM reward with Structure-Aware Fine-Tuning of its LoRA adapters.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    for f in fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        meta = dict(f.metadata)
-        help_text = meta.pop("help")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=help_text)
-            continue
-        kind = {"int": int, "float": float, "int | None": int, "float | None": float}.get(str(f.type), str)
-        parser.add_argument(flag, type=kind, default=f.default, help=help_text, **meta)
-    return parser
+    return add_flags(parser, TrainConfig)
 
 
 def parse_config(argv: list[str] | None, parser: argparse.ArgumentParser) -> TrainConfig:

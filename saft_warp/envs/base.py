@@ -37,11 +37,6 @@ class Mode(enum.IntEnum):
 MAX_SEED = 2**31 - 1
 
 
-def setting(default: Any, doc: str) -> Any:
-    """A config dataclass field that carries its one-line doc (``dataclasses.fields(cfg)[i].metadata["doc"]``)."""
-    return dataclasses.field(default=default, metadata={"doc": doc})
-
-
 def check_config(cfg: Any) -> None:
     """Checks shared by every task config (called from each config's ``__post_init__``)."""
     if not isinstance(cfg.episode_length, int) or cfg.episode_length < 1:

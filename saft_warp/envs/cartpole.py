@@ -19,10 +19,11 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config, setting
+from saft_warp.envs.base import Mode, WarpVecEnv, check_config
 from saft_warp.kernels import cartpole as kernels
 from saft_warp.render import Camera
 from saft_warp.scenes import Scene, register_scene
+from saft_warp.settings import setting
 
 
 @dataclass

@@ -17,10 +17,11 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config, setting
+from saft_warp.envs.base import Mode, WarpVecEnv, check_config
 from saft_warp.kernels import mountaincar as kernels
 from saft_warp.render import Camera, Prop
 from saft_warp.scenes import Scene, register_scene
+from saft_warp.settings import setting
 
 # The car moves in the plane y = 0; the flag and the hill lie behind it at y = hill_depth / 2 and hill_depth.
 CAR_PLANE_Y = 0.0

@@ -39,8 +39,9 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config, setting
+from saft_warp.envs.base import Mode, WarpVecEnv, check_config
 from saft_warp.kernels import reach as kernels
+from saft_warp.settings import setting
 
 #: saft-warp's own Panda description (written by assets/franka/make_franka.py).
 FRANKA_ASSET = Path(saft_warp.assets.__file__).resolve().parent / "franka" / "panda.xml"

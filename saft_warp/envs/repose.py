@@ -57,8 +57,9 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config, setting
+from saft_warp.envs.base import Mode, WarpVecEnv, check_config
 from saft_warp.kernels import repose as kernels
+from saft_warp.settings import setting
 
 ASSET_DIR = Path(saft_warp.assets.__file__).resolve().parent / "allegro"
 #: saft-warp's own hand and cube descriptions (written by assets/allegro/make_allegro.py).

@@ -19,32 +19,29 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from saft_warp import train
+from saft_warp.settings import setting
 
 # Fields that may differ between a saved run and a request for the same run: the length (a longer request
 # resumes the run), how it was resumed, the progress bar, and where the folder is (it may have been moved).
 _NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name")
 
 
-def _doc(default: Any, doc: str) -> Any:
-    return field(default=default, metadata={"doc": doc})
-
-
 @dataclass
 class GtPolicyConfig:
     """The short ``--method gt`` run trained when no gt policy checkpoint is given."""
 
-    iterations: int = _doc(200, "PPO iterations of the main job")
-    num_envs: int | None = _doc(None, "worlds (None: the task's default)")
-    rollout_steps: int | None = _doc(None, "steps per rollout (None: the task's default)")
-    hidden: str = _doc("256,256,256", "actor and critic MLP sizes")
-    seed: int = _doc(0, "seed of the run")
+    iterations: int = setting(200, "PPO iterations of the main job")
+    num_envs: int | None = setting(None, "worlds (None: the task's default)")
+    rollout_steps: int | None = setting(None, "steps per rollout (None: the task's default)")
+    hidden: str = setting("256,256,256", "actor and critic MLP sizes")
+    seed: int = setting(0, "seed of the run")
 
 
 @dataclass
@@ -295,26 +292,26 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
 class RunSize:
     """How big the training runs and evaluation sets of one size are (None: the task's default, the paper's)."""
 
-    iterations: int = _doc(200, "PPO iterations per run")
-    num_envs: int | None = _doc(None, "worlds per run")
-    rollout_steps: int | None = _doc(None, "steps per rollout")
-    pretrain_updates: int | None = _doc(None, "adapter pretraining updates (the operating point)")
-    pretrain_batch: int = _doc(32, "frames per pretraining update")
-    hidden: str = _doc("256,256,256", "actor and critic MLP sizes")
-    cal_samples: int = _doc(64, "CAL anchors per rollout")
-    rlr_windows: int = _doc(2, "RLR windows per rollout")
-    rlr_window: int | None = _doc(None, "RLR window length")
-    pbrl_pairs: int = _doc(64, "PbRL oracle pairs per rollout")
-    epic_interval: int = _doc(10, "the run's own EPIC (random-policy set) every K iterations; 0: never")
-    epic_states: int = _doc(512, "states of the run's own EPIC set (checkpoints store their frames)")
-    seeds: tuple[int, ...] = _doc((0, 1, 2, 3, 4), "seeds per configuration")
-    eval_random: int = _doc(1000, "evaluation-set states from the random policy")
-    eval_policy: int = _doc(1000, "evaluation-set states from the gt policy")
-    eval_envs: int = _doc(64, "worlds rolled out while collecting the evaluation set")
-    eval_horizon: int | None = _doc(None, "steps per evaluation-set half (None: one episode)")
-    scorer_batch: int = _doc(256, "states rendered and scored at once")
-    gt_policy: GtPolicyConfig = _doc(None, "the gt policy trained for the evaluation set when none is given")
-    per_task: dict = _doc(None, "task -> {field: value} overriding the above (and 'gt_policy' fields)")
+    iterations: int = setting(200, "PPO iterations per run")
+    num_envs: int | None = setting(None, "worlds per run")
+    rollout_steps: int | None = setting(None, "steps per rollout")
+    pretrain_updates: int | None = setting(None, "adapter pretraining updates (the operating point)")
+    pretrain_batch: int = setting(32, "frames per pretraining update")
+    hidden: str = setting("256,256,256", "actor and critic MLP sizes")
+    cal_samples: int = setting(64, "CAL anchors per rollout")
+    rlr_windows: int = setting(2, "RLR windows per rollout")
+    rlr_window: int | None = setting(None, "RLR window length")
+    pbrl_pairs: int = setting(64, "PbRL oracle pairs per rollout")
+    epic_interval: int = setting(10, "the run's own EPIC (random-policy set) every K iterations; 0: never")
+    epic_states: int = setting(512, "states of the run's own EPIC set (checkpoints store their frames)")
+    seeds: tuple[int, ...] = setting((0, 1, 2, 3, 4), "seeds per configuration")
+    eval_random: int = setting(1000, "evaluation-set states from the random policy")
+    eval_policy: int = setting(1000, "evaluation-set states from the gt policy")
+    eval_envs: int = setting(64, "worlds rolled out while collecting the evaluation set")
+    eval_horizon: int | None = setting(None, "steps per evaluation-set half (None: one episode)")
+    scorer_batch: int = setting(256, "states rendered and scored at once")
+    gt_policy: GtPolicyConfig = setting(None, "the gt policy trained for the evaluation set when none is given")
+    per_task: dict = setting(None, "task -> {field: value} overriding the above (and 'gt_policy' fields)")
 
     def for_task(self, task: str) -> RunSize:
         """This size with ``task``'s overrides applied."""

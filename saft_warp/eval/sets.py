@@ -30,7 +30,7 @@ import json
 import math
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,29 +39,26 @@ import torch
 from saft_warp import train
 from saft_warp.eval.epic import epic_distance
 from saft_warp.eval.runs import GtPolicyConfig, checkpoint_file, load_checkpoint, run_training
+from saft_warp.settings import setting
 
 SOURCE_RANDOM = 0
 SOURCE_POLICY = 1
 CACHE_VERSION = 1
 
 
-def _doc(default: Any, doc: str) -> Any:
-    return field(default=default, metadata={"doc": doc})
-
-
 @dataclass
 class EvalSetConfig:
     """How an evaluation set is collected (the paper's protocol by default)."""
 
-    task: str = _doc("cartpole", "task name (saft_warp.envs.tasks())")
-    random_states: int = _doc(1000, "states from the random policy")
-    policy_states: int = _doc(1000, "states from the policy trained on the ground truth")
-    num_envs: int = _doc(64, "worlds rolled out together while collecting")
-    horizon: int | None = _doc(None, "steps rolled out per half (None: one episode, at most 1000 steps)")
-    seed: int = _doc(0, "seed of the environments and of the random policy and the state draw")
-    device: str = _doc("cpu", "torch/Warp device the rollouts run on")
-    cache_dir: str = _doc("results/eval/cache", "folder of the cached sets (and of gt policies trained for them)")
-    rotations: int = _doc(10_000, "ReposeCube: random cube rotations in its set instead of rollouts (paper A.5)")
+    task: str = setting("cartpole", "task name (saft_warp.envs.tasks())")
+    random_states: int = setting(1000, "states from the random policy")
+    policy_states: int = setting(1000, "states from the policy trained on the ground truth")
+    num_envs: int = setting(64, "worlds rolled out together while collecting")
+    horizon: int | None = setting(None, "steps rolled out per half (None: one episode, at most 1000 steps)")
+    seed: int = setting(0, "seed of the environments and of the random policy and the state draw")
+    device: str = setting("cpu", "torch/Warp device the rollouts run on")
+    cache_dir: str = setting("results/eval/cache", "folder of the cached sets (and of gt policies trained for them)")
+    rotations: int = setting(10_000, "ReposeCube: random cube rotations in its set instead of rollouts (paper A.5)")
 
     def __post_init__(self) -> None:
         for name in ("random_states", "policy_states"):

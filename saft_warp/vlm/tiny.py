@@ -18,12 +18,13 @@ import dataclasses
 import hashlib
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import nn
+
+from saft_warp.settings import setting
 
 __all__ = [
     "SAFT_TINY",
@@ -44,25 +45,21 @@ VOCAB_SIZE = 49408
 """open_clip's SimpleTokenizer vocabulary (its BPE file ships with open_clip: no download)."""
 
 
-def _doc(default: Any, doc: str) -> Any:
-    return field(default=default, metadata={"doc": doc})
-
-
 @dataclass(frozen=True)
 class TinyConfig:
     """Architecture of ``saft-tiny`` (open_clip's ViT image tower and causal text transformer, small)."""
 
-    image_size: int = _doc(64, "input height and width [px]: the renderer renders at this size")
-    patch_size: int = _doc(8, "ViT patch edge [px]: 64 / 8 = an 8 x 8 grid of tokens")
-    vision_width: int = _doc(128, "width of the image tower's residual stream")
-    vision_layers: int = _doc(4, "transformer blocks of the image tower (each has the c_fc/c_proj LoRA targets)")
-    vision_head_width: int = _doc(32, "width of one attention head in the image tower")
-    mlp_ratio: float = _doc(4.0, "MLP hidden width / residual width, both towers")
-    text_width: int = _doc(64, "width of the text tower (its 49,408 x width token table is most parameters)")
-    text_heads: int = _doc(2, "attention heads of the text tower")
-    text_layers: int = _doc(3, "transformer blocks of the text tower")
-    context_length: int = _doc(32, "tokens per caption or prompt, start and end included (longer ones are cut)")
-    embed_dim: int = _doc(128, "width of the joint image-text embedding")
+    image_size: int = setting(64, "input height and width [px]: the renderer renders at this size")
+    patch_size: int = setting(8, "ViT patch edge [px]: 64 / 8 = an 8 x 8 grid of tokens")
+    vision_width: int = setting(128, "width of the image tower's residual stream")
+    vision_layers: int = setting(4, "transformer blocks of the image tower (each has the c_fc/c_proj LoRA targets)")
+    vision_head_width: int = setting(32, "width of one attention head in the image tower")
+    mlp_ratio: float = setting(4.0, "MLP hidden width / residual width, both towers")
+    text_width: int = setting(64, "width of the text tower (its 49,408 x width token table is most parameters)")
+    text_heads: int = setting(2, "attention heads of the text tower")
+    text_layers: int = setting(3, "transformer blocks of the text tower")
+    context_length: int = setting(32, "tokens per caption or prompt, start and end included (longer ones are cut)")
+    embed_dim: int = setting(128, "width of the joint image-text embedding")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

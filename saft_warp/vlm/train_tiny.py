@@ -40,7 +40,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from saft_warp.settings import add_flags, setting
 from saft_warp.vlm.captions import CaptionVocabulary, captioned_tasks
 from saft_warp.vlm.tiny import (
     SAFT_TINY,
@@ -61,39 +62,35 @@ from saft_warp.vlm.tiny import (
 DEFAULT_TASKS = ("cartpole", "mountaincar", "reach", "repose")
 
 
-def _arg(default: Any, help: str) -> Any:
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class TinyTrainConfig:
     """One training run of saft-tiny; every field is a command-line flag."""
 
-    tasks: str = _arg(",".join(DEFAULT_TASKS), "comma-separated tasks to render and caption")
-    device: str = _arg("auto", "torch/Warp device: cuda:0, cpu, or auto (CUDA when present)")
-    minutes: float = _arg(5.0, "wall-clock budget of the training loop (data and evaluation not included)")
-    steps: int | None = _arg(None, "optimizer steps at most (default: as many as the minutes allow)")
-    batch: int = _arg(512, "images per step, split evenly over the tasks")
-    images_per_task: int = _arg(16384, "rendered frames per task in the data set")
-    variants: int = _arg(8, "randomised looks per task (colours, light, camera); variant 0 is the task's own")
-    jitter: float = _arg(1.0, "strength of the look randomisation and per-image jitter (0: none)")
-    image_size: int = _arg(64, "model input height and width [px], a multiple of 8 (patches: image_size / 8)")
-    lr: float = _arg(1e-3, "AdamW peak learning rate")
-    weight_decay: float = _arg(0.1, "AdamW weight decay (matrices only)")
-    warmup: float = _arg(0.05, "fraction of the run spent warming the learning rate up")
-    eval_states: int = _arg(2000, "states per task in the zero-shot evaluation set")
-    sweep_states: int = _arg(64, "states per task in the sweep of the graded quantity")
-    eval_horizon: int | None = _arg(None, "rollout steps behind the evaluation set (default: one episode, <= 1000)")
-    seed: int = _arg(0, "seed of the data, the initialisation and the batches")
-    threads: int | None = _arg(None, "torch CPU threads (default: torch's; on a busy shared CPU 1 is fastest)")
-    out: str = _arg(str(default_weights_file()), "weights file to write (fp16 safetensors); <out>.json beside it")
-    snapshots: str = _arg("", "comma-separated fractions of the training budget (e.g. 0.25,0.5) at which the weights "
-                              "are also written (<out>-<pct>pct.safetensors) and evaluated")
-    keep: str = _arg("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, "
+    tasks: str = setting(",".join(DEFAULT_TASKS), "comma-separated tasks to render and caption")
+    device: str = setting("auto", "torch/Warp device: cuda:0, cpu, or auto (CUDA when present)")
+    minutes: float = setting(5.0, "wall-clock budget of the training loop (data and evaluation not included)")
+    steps: int | None = setting(None, "optimizer steps at most (default: as many as the minutes allow)")
+    batch: int = setting(512, "images per step, split evenly over the tasks")
+    images_per_task: int = setting(16384, "rendered frames per task in the data set")
+    variants: int = setting(8, "randomised looks per task (colours, light, camera); variant 0 is the task's own")
+    jitter: float = setting(1.0, "strength of the look randomisation and per-image jitter (0: none)")
+    image_size: int = setting(64, "model input height and width [px], a multiple of 8 (patches: image_size / 8)")
+    lr: float = setting(1e-3, "AdamW peak learning rate")
+    weight_decay: float = setting(0.1, "AdamW weight decay (matrices only)")
+    warmup: float = setting(0.05, "fraction of the run spent warming the learning rate up")
+    eval_states: int = setting(2000, "states per task in the zero-shot evaluation set")
+    sweep_states: int = setting(64, "states per task in the sweep of the graded quantity")
+    eval_horizon: int | None = setting(None, "rollout steps behind the evaluation set (default: one episode, <= 1000)")
+    seed: int = setting(0, "seed of the data, the initialisation and the batches")
+    threads: int | None = setting(None, "torch CPU threads (default: torch's; on a busy shared CPU 1 is fastest)")
+    out: str = setting(str(default_weights_file()), "weights file to write (fp16 safetensors); <out>.json beside it")
+    snapshots: str = setting("", "comma-separated fractions of the training budget (e.g. 0.25,0.5) at which the "
+                              "weights are also written (<out>-<pct>pct.safetensors) and evaluated")
+    keep: str = setting("final", "weights that end up in --out: final, or aim (of the snapshots and the final weights, "
                               "the one with the most tasks at zero-shot EPIC within [0.2, 0.45], then the least "
                               "summed distance of the others to that range; the later on ties)")
-    quick: bool = _arg(False, "a pipeline check: tiny data, 3 steps, small evaluation")
-    quiet: bool = _arg(False, "no progress bar")
+    quick: bool = setting(False, "a pipeline check: tiny data, 3 steps, small evaluation")
+    quiet: bool = setting(False, "no progress bar")
 
     def task_list(self) -> list[str]:
         return [t.strip() for t in self.tasks.split(",") if t.strip()]
@@ -760,14 +757,7 @@ def _or_nan(fn: Callable, a: torch.Tensor, b: torch.Tensor) -> float:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m saft_warp.vlm.train_tiny", description=__doc__.split("\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(TinyTrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if str(f.type) == "bool":
-            parser.add_argument(flag, action="store_true", help=f.metadata["help"])
-            continue
-        kind = {"int": int, "float": float, "int | None": int}.get(str(f.type), str)
-        parser.add_argument(flag, type=kind, default=f.default, help=f.metadata["help"])
-    return parser
+    return add_flags(parser, TinyTrainConfig)
 
 
 def main(argv: list[str] | None = None) -> int:
