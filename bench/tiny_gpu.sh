@@ -12,7 +12,7 @@ rm -rf "$stage" && mkdir -p "$stage"
 jobs=("$@")
 if (( ${#jobs[@]} == 0 )); then
   jobs=(
-    "saft_warp.vlm.train_tiny:300:--device+cuda:0+--images-per-task+2048+--variants+4+--batch+96+--steps+1000+--snapshots+0.5,0.75+--keep+aim+--quiet+--out+/tmp/tiny/saft-tiny.safetensors"
+    "saft_warp.vlm.train_tiny:300:--device+cuda:0+--images-per-task+2048+--variants+4+--batch+96+--steps+1000+--snapshots+0.5,0.75+--keep+aim+--sweep-states+48+--quiet+--out+/tmp/tiny/saft-tiny.safetensors"
     "saft_warp.experiments:170:epic+--quick+--vlm+saft-tiny+--out-dir+@OUT/results+--cache-dir+/tmp/expcache"
     "saft_warp.experiments:170:policy+--quick+--vlm+saft-tiny+--out-dir+@OUT/results+--cache-dir+/tmp/expcache"
   )
