@@ -22,13 +22,7 @@ TINY_RUN = dict(vlm="tiny-random", device=DEVICE, num_envs=4, rollout_steps=4, p
                 epic_interval=0, cal_samples=4, hidden="16,16", quiet=True)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # Tiny tensors on a shared CPU: one thread avoids contention that makes each op milliseconds long.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

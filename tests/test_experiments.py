@@ -11,19 +11,12 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 import pytest
-import torch
 
 from saft_warp import experiments
 from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # Tiny tensors on a shared CPU: one thread avoids contention that makes each op milliseconds long.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
