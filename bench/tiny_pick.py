@@ -27,8 +27,8 @@ from saft_warp.vlm.tiny import read_weights
 from saft_warp.vlm.train_tiny import (
     AIM,
     DEFAULT_TASKS,
-    _cpu_name,
     aim_score,
+    device_label,
     evaluate,
     resolve_device,
 )
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": dataclasses.asdict(chosen["config"]), "training": chosen["training"],
         "loss_curve": [p for p in run.get("loss_curve", []) if p[0] <= (chosen["steps"] or 0)],
         "zero_shot": chosen["zero_shot"], "aim": list(AIM),
-        "evaluated_on": device if device != "cpu" else _cpu_name(),
+        "evaluated_on": device_label(device),
         "candidates": [{k: v for k, v in c.items() if k not in ("training", "config", "score")} for c in scored],
     }
     write_results(report, "saft-tiny", str(dest / "saft-tiny.json"), quick=False)

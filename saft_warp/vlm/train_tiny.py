@@ -460,7 +460,7 @@ def train(cfg: TinyTrainConfig) -> dict:
             "tasks": tasks, "images_per_task": cfg.images_per_task, "variants": cfg.variants, "jitter": cfg.jitter,
             "steps": step, "batch": per_task * len(tasks), "lr": cfg.lr, "weight_decay": cfg.weight_decay,
             "seed": cfg.seed, "train_seconds": round(seconds, 1), "data_seconds": round(data_s, 1),
-            "device": device, "device_name": torch.cuda.get_device_name(device) if cuda else _cpu_name(),
+            "device": device, "device_name": device_label(device),
             "final_loss": round(loss_value, 4), "parameters": n_params, "captions": len(vocab.captions),
         }
 
@@ -556,7 +556,10 @@ def _patch_for(image_size: int) -> int:
     return image_size // 8
 
 
-def _cpu_name() -> str:
+def device_label(device: str) -> str:
+    """What reports record as the machine: the GPU's name for a CUDA device, else the CPU's model and cores."""
+    if str(device).startswith("cuda"):
+        return torch.cuda.get_device_name(device)
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
