@@ -9,13 +9,12 @@ from __future__ import annotations
 from results_file import write_results
 import argparse
 import math
-import platform
 import time
 
 import torch
 import torch.nn.functional as F
 
-from saft_warp import augment
+from saft_warp import augment, devices
 
 PLANS = {
     "hflip": ["hflip"],
@@ -115,7 +114,7 @@ def main() -> None:
     )
 
     report = {
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",
+        "device": devices.label(device),
         "views": args.views,
         "size": args.size,
         "dtype": dtype_name,

@@ -28,7 +28,6 @@ from results_file import write_results
 from timing import env_steps_per_s
 import argparse
 import gc
-import platform
 import time
 
 import numpy as np
@@ -36,6 +35,7 @@ import torch
 import warp as wp
 
 import saft_warp.envs as envs
+from saft_warp import devices
 
 
 def capture(frame, device):
@@ -146,7 +146,7 @@ def main() -> None:
     sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 224])
     args.min_time = args.min_time if args.min_time is not None else (0.02 if args.quick else 0.3)
     args.min_steps = args.min_steps if args.min_steps is not None else (4 if args.quick else 20)
-    gpu = torch.cuda.get_device_name(torch.device(str(device))) if device.is_cuda else platform.processor() or "cpu"
+    gpu = devices.label(str(device))
     print(f"device: {gpu} ({device})")
     print(f"{'task':<12} {'worlds':>6} {'size':>5} {'measurement':<14} {'env-steps/s':>14} {'ms/step':>9}")
 

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 from results_file import write_results
 import argparse
-import platform
 import time
 
 import newton
 import torch
 import warp as wp
 
+from saft_warp import devices
 from saft_warp.envs.reach import SOLVERS, ReachConfig, ReachEnv
 
 SOLVER_CLASSES = {"mujoco": "SolverMuJoCo", "featherstone": "SolverFeatherstone"}
@@ -89,7 +89,7 @@ def main() -> None:
     base = next(iter(configs.values()))
     report = {
         "task": "reach",
-        "device": device.name if device.is_cuda else platform.processor() or "cpu",
+        "device": devices.label(str(device)),
         "graph_capture": bool(device.is_cuda),
         "image_size": [args.size, args.size],
         "solvers": [SOLVER_CLASSES[solver] for solver in configs],

@@ -26,14 +26,13 @@ from __future__ import annotations
 from results_file import write_results
 import argparse
 import gc
-import platform
 import time
 
 import numpy as np
 import torch
 import warp as wp
 
-from saft_warp import scenes
+from saft_warp import devices, scenes
 from saft_warp.render import Renderer, RenderSettings
 
 SCENES = ("bench_cartpole", "bench_cartpole_sparse")
@@ -176,7 +175,7 @@ def main() -> None:
     sizes = args.sizes or ([32, 48] if args.quick else [64, 128, 224])
     reps = args.reps or (2 if args.quick else 30)
     warmup = 1 if args.quick else 5
-    gpu = torch.cuda.get_device_name(torch.device(str(device))) if device.is_cuda else platform.processor() or "cpu"
+    gpu = devices.label(str(device))
 
     settings = RenderSettings(depth_and_ids=False, tile_size=args.tile_size, segments=args.segments)
     results, checks = [], {}

@@ -28,13 +28,12 @@ from timing import env_steps_per_s
 import argparse
 import gc
 import pathlib
-import platform
 import time
 
 import torch
 import warp as wp
 
-from saft_warp import envs
+from saft_warp import devices, envs
 
 
 def make_env(worlds: int, size: int, device: str, graph: bool) -> envs.WarpVecEnv:
@@ -150,7 +149,7 @@ def main() -> None:
     episode_steps = args.episode_steps or (6 if args.quick else envs.task_config("repose").episode_length)
     min_time = args.min_time if args.min_time is not None else (0.01 if args.quick else 1.0)
     min_steps = args.min_steps if args.min_steps is not None else (2 if args.quick else 20)
-    gpu = torch.cuda.get_device_name(torch.device(str(device))) if device.is_cuda else platform.processor() or "cpu"
+    gpu = devices.label(str(device))
     print(f"device: {gpu} ({device})")
     print(f"{'worlds':>6} {'size':>5} {'measurement':<15} {'env-steps/s':>12} {'ms/step':>9}  graph")
 

@@ -23,15 +23,9 @@ from pathlib import Path
 
 from results_file import write_results
 
+from saft_warp import devices
 from saft_warp.vlm.tiny import read_weights
-from saft_warp.vlm.train_tiny import (
-    AIM,
-    DEFAULT_TASKS,
-    aim_score,
-    device_label,
-    evaluate,
-    resolve_device,
-)
+from saft_warp.vlm.train_tiny import AIM, DEFAULT_TASKS, aim_score, evaluate
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
@@ -69,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{path}: not a saft-tiny weights file ({err})")
         infos.append((cfg, info))
     try:
-        device = resolve_device(args.device)
+        device = devices.resolve(args.device)
     except ValueError as err:
         parser.error(str(err))
 
@@ -95,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": dataclasses.asdict(chosen["config"]), "training": chosen["training"],
         "loss_curve": [p for p in run.get("loss_curve", []) if p[0] <= (chosen["steps"] or 0)],
         "zero_shot": chosen["zero_shot"], "aim": list(AIM),
-        "evaluated_on": device_label(device),
+        "evaluated_on": devices.label(device),
         "candidates": [{k: v for k, v in c.items() if k not in ("training", "config", "score")} for c in scored],
     }
     write_results(report, "saft-tiny", str(dest / "saft-tiny.json"), quick=False)

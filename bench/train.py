@@ -19,7 +19,6 @@ from results_file import write_results
 import argparse
 import csv
 import json
-import platform
 import statistics
 import sys
 import tempfile
@@ -28,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from saft_warp import train
+from saft_warp import devices, train
 
 
 # Isaac Lab's cartpole PPO (gamma 0.99, 5 epochs x 4 mini-batches, entropy 0.005) with -omega^2 scaled to unit
@@ -82,8 +81,8 @@ def main() -> None:
     vlm = "tiny-random" if quick else args.vlm
     common = ["--task", "cartpole", "--device", args.device, "--num-envs", str(envs_n), "--epic-interval", "0",
               "--save-interval", "100000"]
-    cpu = f"none (CPU: {platform.processor() or platform.machine()})"
-    result: dict = {"gpu": torch.cuda.get_device_name(0) if args.device.startswith("cuda") else cpu,
+    device = devices.resolve(args.device)
+    result: dict = {"gpu": devices.label(device) if device.startswith("cuda") else f"none (CPU: {devices.label(device)})",
                     "torch": torch.__version__, "num_envs": envs_n, "vlm": vlm, "date": time.strftime("%Y-%m-%d")}
     with tempfile.TemporaryDirectory() as log_dir:
         # 1. the ground-truth curve

@@ -27,7 +27,6 @@ import argparse
 import copy
 import gc
 import json
-import platform
 import sys
 import time
 import traceback
@@ -35,6 +34,7 @@ import traceback
 import torch
 import torch.nn.functional as F
 
+from saft_warp import devices
 from saft_warp.saft import CalSample, RlrSample, SaftConfig, SaftUpdater
 from saft_warp.vlm import FastPathConfig, LoraSettings, RewardModel, WeightsNotFoundError, load_backbone
 from saft_warp.vlm.lora import import_peft
@@ -151,7 +151,7 @@ def main() -> None:
 
     results: dict = {
         "what": "VLM reward images/s and SAFT update time",
-        "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",
+        "gpu": devices.label(device),
         "device": str(device),
         "torch": torch.__version__,
         "python": sys.version.split()[0],

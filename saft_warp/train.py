@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from saft_warp import devices
 from saft_warp.settings import add_flags, setting
 
 METHODS = ("gt", "base", "gbr", "saft-cal", "saft-rlr", "saft-cal-rlr", "pbrl", "averaging")
@@ -130,6 +131,10 @@ def parse_config(argv: list[str] | None, parser: argparse.ArgumentParser) -> Tra
         [int(h) for h in cfg.hidden.split(",")]
     except ValueError:
         parser.error(f"--hidden must be comma-separated integers, got {cfg.hidden!r}")
+    try:
+        devices.check(cfg.device)
+    except ValueError as err:
+        parser.error(str(err))
     log_dir = Path(cfg.log_dir)
     if log_dir.exists() and not log_dir.is_dir():
         parser.error(f"--log-dir {cfg.log_dir} is a file, not a folder")
@@ -141,12 +146,6 @@ def parse_config(argv: list[str] | None, parser: argparse.ArgumentParser) -> Tra
         except FileNotFoundError as err:
             parser.error(str(err))
     return cfg
-
-
-def resolve_device(name: str) -> str:
-    if name == "auto":
-        return "cuda:0" if torch.cuda.is_available() else "cpu"
-    return name
 
 
 def task_defaults(cfg: TrainConfig, task_cfg: Any) -> TrainConfig:
@@ -519,7 +518,7 @@ class Trainer:
         if cfg.distributed:
             self.rank, self.device = distributed.init(cfg.device)
         else:
-            self.device = resolve_device(cfg.device)
+            self.device = devices.resolve(cfg.device)
         self.resume_state = None
         if cfg.resume is not None:
             ckpt_path = find_checkpoint(cfg.resume)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from saft_warp import envs
+from saft_warp import devices, envs
 from saft_warp.vlm import WeightsNotFoundError, load_backbone, load_reward_model
 from saft_warp.vlm.captions import CaptionVocabulary, caption_task, captioned_tasks
 from saft_warp.vlm.tiny import (
@@ -20,7 +20,7 @@ from saft_warp.vlm.tiny import (
     load_tiny,
     save_weights,
 )
-from saft_warp.vlm.train_tiny import TinyTrainConfig, check_config, device_label, render_task, train
+from saft_warp.vlm.train_tiny import TinyTrainConfig, check_config, render_task, train
 
 TASKS = ("cartpole", "mountaincar", "reach", "repose")
 SWEEP = 24
@@ -344,7 +344,7 @@ def test_tiny_pick_installs_the_best_scored_file_with_its_report(tmp_path, monke
     assert report["zero_shot"] == best["zero_shot"] and report["training"]["steps"] == best["steps"]
     assert (dest / "saft-tiny.safetensors").read_bytes() == Path(best["weights"]).read_bytes()
     # The machine it was scored on, by name (the CPU's model here), as the training figures name theirs.
-    assert report["evaluated_on"] == picked["evaluated_on"] == device_label("cpu") != "cpu"
+    assert report["evaluated_on"] == picked["evaluated_on"] == devices.label("cpu") != "cpu"
     with pytest.raises(SystemExit) as exit_info:
         tiny_pick.main([str(out), "--dest", str(dest), "--out", str(out)])  # a JSON file is no weights file
     assert exit_info.value.code == 2
@@ -391,3 +391,5 @@ def test_bad_input_is_refused(tmp_path, monkeypatch):
         check_config(TinyTrainConfig(keep="best"))
     with pytest.raises(ValueError, match="--tasks"):
         check_config(TinyTrainConfig(tasks="pendulum"))
+    with pytest.raises(ValueError, match="--device must be"):
+        check_config(TinyTrainConfig(device="gpu"))

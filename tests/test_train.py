@@ -179,6 +179,7 @@ def test_first_line_names_the_reward_model(tmp_path, capsys):
         (["--vlm-checkpoint", "/nonexistent/weights.pt"], "no such file"),
         (["--vlm", "no-such-backbone", "--iterations", "0"], "no-such-backbone"),
         (["--reward-scale", "0"], "--reward-scale must be a positive number"),
+        (["--device", "gpu"], "--device must be cpu, cuda, cuda:N or auto, got 'gpu'"),
     ],
 )
 def test_bad_input_is_a_one_line_error_with_status_2(tmp_path, capsys, argv, message):

@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-import torch
+from saft_warp import devices
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -94,16 +94,14 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         parser.error(f"--out-dir {args.out_dir} is a file, not a folder")
     if args.command == "landscape" and args.task != "reach":
         parser.error(f"the landscape is defined for reach only (end-effector xy around the goal), not {args.task}")
-    if args.device not in ("auto", "cpu") and not str(args.device).startswith("cuda"):
-        parser.error(f"--device must be cpu, cuda[:N] or auto, got {args.device}")
-    if str(args.device).startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: CUDA is not available here")
+    try:
+        devices.check(args.device)
+    except ValueError as err:
+        parser.error(str(err))
 
 
 def main(argv: list[str] | None = None) -> int:
     import warp as wp
-
-    from saft_warp import train
 
     wp.config.log_level = wp.LOG_WARNING
     parser = build_parser()
@@ -111,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.prog = parser.prog
     _check(parser, args)
-    args.device = train.resolve_device(args.device)
+    args.device = devices.resolve(args.device)
     args.vlm = args.vlm or ("tiny-random" if args.tiny else "auto")
     args.cache_dir = args.cache_dir or str(Path(args.out_dir) / "eval" / "cache")
     try:

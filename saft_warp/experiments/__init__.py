@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 
+from saft_warp import devices
 from saft_warp.experiments.catalog import EXPERIMENTS
 from saft_warp.experiments.common import Context, add_common_flags
 
@@ -37,8 +38,6 @@ def build_parser():
 def _check(parser, args) -> None:
     from pathlib import Path
 
-    import torch
-
     for name in ("iterations", "num_envs", "rollout_steps", "eval_states", "pbrl_iterations"):
         value = getattr(args, name, None)
         if value is not None and value < (2 if name == "eval_states" else 1):
@@ -54,10 +53,10 @@ def _check(parser, args) -> None:
     out = Path(args.out_dir)
     if out.exists() and not out.is_dir():
         parser.error(f"--out-dir {args.out_dir} is a file, not a folder")
-    if args.device not in ("auto", "cpu") and not str(args.device).startswith("cuda"):
-        parser.error(f"--device must be cpu, cuda[:N] or auto, got {args.device}")
-    if str(args.device).startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: CUDA is not available here")
+    try:
+        devices.check(args.device)
+    except ValueError as err:
+        parser.error(str(err))
     if args.vlm_checkpoint is not None and not Path(args.vlm_checkpoint).exists():
         parser.error(f"--vlm-checkpoint {args.vlm_checkpoint}: no such file or folder")
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from saft_warp import devices
 from saft_warp.eval import results, runs, sets
 
 SIZE_NAMES = ("tiny", "quick", "full")
@@ -94,12 +95,10 @@ class Context:
     """One experiment invocation: flags, sizes, the runs it trains, EPIC, result files."""
 
     def __init__(self, name: str, args: argparse.Namespace) -> None:
-        from saft_warp import train
-
         self.name = name
         self.args = args
         self.size_name = "tiny" if args.tiny else "quick" if args.quick else "full"
-        self.device = train.resolve_device(args.device)
+        self.device = devices.resolve(args.device)
         self.out_dir = Path(args.out_dir) / name
         self.runs_dir = self.out_dir / "runs"
         self.cache_dir = Path(args.cache_dir) if args.cache_dir else Path(args.out_dir) / "eval" / "cache"

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from saft_warp import devices
 from saft_warp.settings import add_flags, setting
 from saft_warp.vlm.captions import CaptionVocabulary, captioned_tasks
 from saft_warp.vlm.tiny import (
@@ -345,14 +346,6 @@ def render_task(task: str, count: int, variants: int, image_size: int, strength:
 # ---------------------------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------------------------
-def resolve_device(name: str) -> str:
-    if name == "auto":
-        return "cuda:0" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for but CUDA is not available")
-    return name
-
-
 def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     # open_clip's training recipe: no decay on gains, biases and the temperature.
     decay, rest = [], []
@@ -370,6 +363,7 @@ def _lr_factor(progress: float, warmup: float) -> float:
 
 def check_config(cfg: TinyTrainConfig) -> None:
     """Bad settings are a ValueError naming the flag."""
+    devices.check(cfg.device)
     tasks = cfg.task_list()
     if not tasks:
         raise ValueError("--tasks names no task")
@@ -412,7 +406,7 @@ def train(cfg: TinyTrainConfig) -> dict:
     if cfg.quick:
         cfg = dataclasses.replace(cfg, **QUICK)
     check_config(cfg)
-    device = resolve_device(cfg.device)
+    device = devices.resolve(cfg.device)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     tasks = cfg.task_list()
@@ -460,7 +454,7 @@ def train(cfg: TinyTrainConfig) -> dict:
             "tasks": tasks, "images_per_task": cfg.images_per_task, "variants": cfg.variants, "jitter": cfg.jitter,
             "steps": step, "batch": per_task * len(tasks), "lr": cfg.lr, "weight_decay": cfg.weight_decay,
             "seed": cfg.seed, "train_seconds": round(seconds, 1), "data_seconds": round(data_s, 1),
-            "device": device, "device_name": device_label(device),
+            "device": device, "device_name": devices.label(device),
             "final_loss": round(loss_value, 4), "parameters": n_params, "captions": len(vocab.captions),
         }
 
@@ -554,19 +548,6 @@ def _patch_for(image_size: int) -> int:
     if image_size % 8:
         raise ValueError(f"--image-size {image_size} must be a multiple of 8 (an 8 x 8 grid of patches)")
     return image_size // 8
-
-
-def device_label(device: str) -> str:
-    """What reports record as the machine: the GPU's name for a CUDA device, else the CPU's model and cores."""
-    if str(device).startswith("cuda"):
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip() + f" ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return f"CPU ({os.cpu_count()} cores)"
 
 
 # ---------------------------------------------------------------------------------------------------------------
