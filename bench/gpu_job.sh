@@ -6,7 +6,7 @@
 #   bash bench/gpu_job.sh render:200 envs:200:--min-time+0.2 reach:90   (NAME:SECONDS[:ARGS, '+' for spaces])
 # A NAME with a dot is a module, run as `python -m NAME` from /tmp/src; '@OUT' in ARGS stands for the results
 # folder. Weights of saft-tiny trained here with `--out /tmp/tiny/saft-tiny.safetensors` replace the carried ones
-# in the layout of every later call on the same machine, so later jobs use them.
+# in the layout before every later job, in this call or a later one on the same machine, so later jobs use them.
 # With no job it only installs the layout and checks the imports.
 set -u
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -14,7 +14,13 @@ out=${OUT:-/tmp/out}
 mkdir -p "$out" /tmp/src
 rm -rf /tmp/src/saft_warp && cp -r "$root/saft_warp" /tmp/src/ && cp -r "$root/kernels" /tmp/src/saft_warp/kernels \
   && cp -r "$root/assets" /tmp/src/saft_warp/assets
-if [[ -f /tmp/tiny/saft-tiny.safetensors ]]; then cp /tmp/tiny/saft-tiny.* /tmp/src/saft_warp/assets/vlm/; echo "saft-tiny: the weights trained on this machine"; fi
+use_trained_tiny() {
+  if [[ -f /tmp/tiny/saft-tiny.safetensors ]]; then
+    cp /tmp/tiny/saft-tiny.safetensors /tmp/tiny/saft-tiny.json /tmp/src/saft_warp/assets/vlm/ 2>/dev/null
+    echo "saft-tiny: the weights trained on this machine ($(sha256sum /tmp/tiny/saft-tiny.safetensors | cut -c1-12))"
+  fi
+}
+use_trained_tiny
 export PYTHONPATH=/tmp/src${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 python -c "import torch, warp, newton; print('torch', torch.__version__, 'warp', warp.__version__, 'newton', newton.__version__)" 2>&1 | tail -1 | tee -a "$out/gpu.txt"
@@ -24,6 +30,7 @@ for job in "$@"; do
   extra=${extra//+/ }
   extra=${extra//@OUT/$out}
   echo "=== $name (limit ${limit}s) $extra"
+  use_trained_tiny  # a train_tiny job earlier in this call trains the weights the later jobs score with
   start=$(date +%s)
   # shellcheck disable=SC2086
   if [[ $name == *.* ]]; then
