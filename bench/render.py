@@ -32,7 +32,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp import devices, scenes
+from saft_warp import devices
+from saft_warp.render import scenes
 from saft_warp.render import Renderer, RenderSettings
 
 SCENES = ("bench_cartpole", "bench_cartpole_sparse")

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from saft_warp import devices
 from saft_warp.saft import CalSample, RlrSample, SaftConfig, SaftUpdater
 from saft_warp.vlm import FastPathConfig, LoraSettings, RewardModel, WeightsNotFoundError, load_backbone
-from saft_warp.vlm.lora import import_peft
+import peft
 
 GOAL = "pole vertically upright on top of the cart"
 BASELINE = "pole and cart"
@@ -249,7 +249,6 @@ def main() -> None:
     # -- LoRA update throughput -------------------------------------------------------------------------------
     xt = test_images(train_batch, size, device, dtype, seed=7)
     settings = LoraSettings()
-    peft = import_peft()
 
     def time_update(step, label):
         reset_peak(device)

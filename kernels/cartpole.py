@@ -4,11 +4,7 @@ joint coordinates are (cart position, pole angle) at [2 w, 2 w + 1], and likewis
 
 import warp as wp
 
-# What a launch of the step kernel does (host code passes one of these as `mode`).
-MODE_STEP = wp.constant(0)  # advance one step: reward, episode counters, reset the worlds whose time is up
-MODE_RESET_ALL = wp.constant(1)  # reset every world, drawing from each world's current random stream
-MODE_RESEED_ALL = wp.constant(2)  # reseed every world's random stream from the seed, then reset every world
-MODE_STATE_SET = wp.constant(3)  # the state was written from outside: recompute what derives from it
+from saft_warp.kernels.modes import MODE_RESEED_ALL, MODE_RESET_ALL, MODE_STEP
 
 
 @wp.func

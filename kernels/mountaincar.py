@@ -3,11 +3,7 @@ the car's pose for the renderer, one thread per world, in a single launch per st
 
 import warp as wp
 
-# What a launch of the step kernel does (host code passes one of these as `mode`).
-MODE_STEP = wp.constant(0)  # advance one step: reward, episode counters, reset the worlds whose time is up
-MODE_RESET_ALL = wp.constant(1)  # reset every world, drawing from each world's current random stream
-MODE_RESEED_ALL = wp.constant(2)  # reseed every world's random stream from the seed, then reset every world
-MODE_STATE_SET = wp.constant(3)  # the state was written from outside: recompute what derives from it
+from saft_warp.kernels.modes import MODE_RESEED_ALL, MODE_RESET_ALL, MODE_STATE_SET, MODE_STEP
 
 
 @wp.func

@@ -6,12 +6,9 @@ joints (fingers) works too; a world's bodies are ``body_q[w * bodies_per_world +
 
 import warp as wp
 
+from saft_warp.kernels.modes import MODE_RESEED_ALL, MODE_RESET_ALL, MODE_STATE_SET, MODE_STEP
+
 ARM_JOINTS = wp.constant(7)
-# What a launch of the step kernels does: the values of saft_warp.envs.base.Mode.
-MODE_STEP = wp.constant(0)  # advance one step: reward, episode counters, goals, reset the worlds whose time is up
-MODE_RESET_ALL = wp.constant(1)  # reset every world, drawing from each world's current random stream
-MODE_RESEED_ALL = wp.constant(2)  # reseed every world's random stream from the seed, then reset every world
-MODE_STATE_SET = wp.constant(3)  # the state was written from outside: recompute what derives from it
 
 
 @wp.func

@@ -6,13 +6,9 @@ likewise with DOFs), the cube's free joint at ``cube_coord`` (position, then an 
 
 import warp as wp
 
-HAND_JOINTS = wp.constant(16)
+from saft_warp.kernels.modes import MODE_RESEED_ALL, MODE_RESET_ALL, MODE_STATE_SET, MODE_STEP
 
-# What a launch of the step kernels does (the values of saft_warp.envs.base.Mode).
-MODE_STEP = wp.constant(0)
-MODE_RESET_ALL = wp.constant(1)
-MODE_RESEED_ALL = wp.constant(2)
-MODE_STATE_SET = wp.constant(3)
+HAND_JOINTS = wp.constant(16)
 
 
 @wp.func

@@ -34,13 +34,8 @@ import torch
 import warp as wp
 
 from saft_warp.kernels import augment as kernels
+from saft_warp.render.types import CLIP_MEAN, CLIP_STD, DEFAULT_BACKGROUND
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-"""OpenAI CLIP's per-channel pixel mean (also open_clip's OPENAI_DATASET_MEAN)."""
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
-"""OpenAI CLIP's per-channel pixel standard deviation."""
-DEFAULT_BACKGROUND = (0.9, 0.9, 0.9)
-"""The renderer's default background colour (RGB in [0, 1]), the default fill of rotations."""
 
 _PIXEL_DTYPES = (torch.float32, torch.bfloat16)
 _INDEX_DTYPES = (torch.int32, torch.int64)

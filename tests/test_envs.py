@@ -17,8 +17,6 @@ from tensordict import TensorDict
 
 import saft_warp.envs as envs
 from saft_warp.envs.base import Mode
-from saft_warp.kernels import cartpole as cartpole_kernels
-from saft_warp.kernels import mountaincar as mountaincar_kernels
 
 DEVICE = "cpu"
 TASKS = ("cartpole", "mountaincar")
@@ -53,7 +51,7 @@ def test_vecenv_interface(task):
     assert env.state_vector().shape == (3, env.state_dim)
     assert torch.equal(env.episode_length_buf, torch.ones(3, dtype=torch.int32))
     cfg = env.cfg
-    for name in ("goal_prompt", "baseline_prompt", "positives", "negatives", "aux_loss", "rlr_window",
+    for name in ("goal_prompt", "baseline_prompt", "positives", "negatives", "rlr_window",
                  "rollout_steps", "num_envs", "pretrain_updates", "reward_range"):
         assert hasattr(cfg, name), name
 
@@ -70,12 +68,6 @@ def test_paper_settings():
     # Every config field carries its one-line doc.
     for cfg in (cp, mc):
         assert all(f.metadata.get("doc") for f in dataclasses.fields(cfg))
-
-
-def test_modes_agree_with_kernels():
-    for module in (cartpole_kernels, mountaincar_kernels):
-        assert (module.MODE_STEP, module.MODE_RESET_ALL, module.MODE_RESEED_ALL, module.MODE_STATE_SET) == (
-            Mode.STEP, Mode.RESET_ALL, Mode.RESEED_ALL, Mode.STATE_SET)
 
 
 def test_bad_construction():

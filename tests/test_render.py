@@ -16,8 +16,8 @@ import warp as wp
 
 import newton
 from newton.sensors import SensorCamera
-from saft_warp import scenes
-from saft_warp.render import CLIP_MEAN, CLIP_STD, Camera, Prop, Renderer, RenderSettings, image_grid, main
+from saft_warp.render import CLIP_MEAN, CLIP_STD, Camera, Prop, Renderer, RenderSettings, image_grid, scenes
+from saft_warp.render.__main__ import main
 
 DEVICE = "cpu"
 GOLDEN = Path(__file__).parent / "golden"

@@ -15,41 +15,29 @@ from __future__ import annotations
 import abc
 import dataclasses
 import enum
-import math
 from typing import Any
 
+import newton
 import torch
 import warp as wp
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from saft_warp.kernels import modes
+from saft_warp.render import Renderer, RenderSettings
+
 
 class Mode(enum.IntEnum):
-    """What one launch of a task's step kernel does (the task kernels define the same values as MODE_*)."""
+    """What one launch of a task's step kernel does (the values of :mod:`saft_warp.kernels.modes`)."""
 
-    STEP = 0  # advance one step: reward, episode counters, reset the worlds whose time is up
-    RESET_ALL = 1  # reset every world, drawing from each world's current random stream
-    RESEED_ALL = 2  # reseed every world's random stream from the seed, then reset every world
-    STATE_SET = 3  # the state was written from outside: recompute what derives from it
+    STEP = int(modes.MODE_STEP)
+    RESET_ALL = int(modes.MODE_RESET_ALL)
+    RESEED_ALL = int(modes.MODE_RESEED_ALL)
+    STATE_SET = int(modes.MODE_STATE_SET)
 
 
 # wp.rand_init takes a 32-bit signed seed.
 MAX_SEED = 2**31 - 1
-
-
-def check_config(cfg: Any) -> None:
-    """Checks shared by every task config (called from each config's ``__post_init__``)."""
-    if not isinstance(cfg.episode_length, int) or cfg.episode_length < 1:
-        raise ValueError(f"episode_length must be an integer >= 1, got {cfg.episode_length!r}")
-    if cfg.graph_capture not in (None, True, False):
-        raise ValueError(f"graph_capture must be None, True or False, got {cfg.graph_capture!r}")
-    lo, hi = cfg.reward_range
-    if not lo < hi:
-        raise ValueError(f"reward_range must be (R_min, R_max) with R_min < R_max, got {cfg.reward_range!r}")
-    for name in ("background", "light_direction"):
-        value = getattr(cfg, name)
-        if len(value) != 3 or not all(math.isfinite(float(c)) for c in value):
-            raise ValueError(f"{name} must be three finite numbers, got {value!r}")
 
 
 def _check_num_envs(num_envs: Any) -> int:
@@ -245,8 +233,6 @@ class WarpVecEnv(VecEnv):
 
     def _state_arrays(self) -> dict[str, wp.array]:
         """Every Warp buffer the env owns (its own and its Newton states' and controls'), by attribute name."""
-        import newton
-
         found: dict[str, wp.array] = {}
         for name, value in vars(self).items():
             if isinstance(value, wp.array):
@@ -294,16 +280,13 @@ class WarpVecEnv(VecEnv):
         use)."""
         name = self._camera_name(camera)
         if name not in self._renderers:
-            from saft_warp.render import Renderer, RenderSettings
-
             (height, width), cfg = self.image_size, self.cfg
             with wp.ScopedDevice(self.wp_device):
                 self._renderers[name] = Renderer(
                     self.model, width, height, cameras=[self._camera_set()[name]], background=cfg.background,
                     light_direction=cfg.light_direction, ambient=cfg.ambient, props=self._props(),
-                    # Tasks whose config lacks the switch get depth and shape ids too.
                     settings=RenderSettings(graph=self._use_graph,
-                                            depth_and_ids=getattr(cfg, "render_depth_and_ids", True)),
+                                            depth_and_ids=cfg.render_depth_and_ids),
                     **({"mean": self.normalization[0], "std": self.normalization[1]} if self.normalization else {}),
                 )
         return self._renderers[name]

@@ -19,15 +19,15 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config
+from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import cartpole as kernels
 from saft_warp.render import Camera
-from saft_warp.scenes import Scene, register_scene
 from saft_warp.settings import setting
 
 
 @dataclass
-class CartPoleConfig:
+class CartPoleConfig(TaskConfig):
     """Everything about the CartPole task in one place."""
 
     # --- physics (Isaac Lab's cartpole asset and CartpoleRGBCameraEnvCfg) ---
@@ -78,7 +78,6 @@ class CartPoleConfig:
     baseline_prompt: str = setting("pole and cart", "VLM baseline prompt")
     positives: tuple[str, ...] = setting(("hflip",), "CAL positive augmentations (saft_warp.augment plan)")
     negatives: tuple[str, ...] = setting(("vflip",), "CAL negative augmentations (hard)")
-    aux_loss: str = setting("cal", "SAFT auxiliary loss ('cal'; RLR also applies)")
     rlr_window: int = setting(32, "RLR window of consecutive states")
     rollout_steps: int = setting(32, "PPO rollout steps per world")
     num_envs: int = setting(64, "worlds in the paper's runs")
@@ -87,15 +86,8 @@ class CartPoleConfig:
         (-60.0, 0.0), "(R_min, R_max) scaling the ground truth for pretraining: -omega^2 of a pole falling "
                       "freely from upright to hanging is about -61")
 
-    # --- running ---
-    validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
-    render_depth_and_ids: bool = setting(False, "renders also write .depth and .shape_ids (else they stay inf "
-                                                "and -1; the VLM needs only .pixels)")
-    graph_capture: bool | None = setting(None, "replay the step and renders as graphs (None: on CUDA only)")
-    log_metrics: bool = setting(True, "put per-step means (gt reward, upright fraction) in extras['log']")
-
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         if not isinstance(self.decimation, int) or self.decimation < 1:
             raise ValueError(f"decimation must be an integer >= 1, got {self.decimation!r}")
         for name in ("physics_dt", "cart_mass", "pole_mass", "pole_com", "rail_limit", "action_scale",
@@ -201,11 +193,3 @@ def _box_inertia(mass: float, size: tuple[float, float, float]) -> wp.mat33:
     """Inertia of a solid box about its centre."""
     x, y, z = size
     return wp.mat33(np.diag([y * y + z * z, x * x + z * z, x * x + y * y]) * (mass / 12.0))
-
-
-@register_scene("cartpole")
-def cartpole_scene(num_envs: int, device=None, seed: int = 0) -> Scene:
-    """The task's worlds in their reset states, from its side camera (for the renderer's command line)."""
-    env = CartPoleEnv(CartPoleConfig(), num_envs, wp.get_device(device), seed)
-    return Scene(env.model, env.state, [env._cameras()["side"]], env._props(),
-                 "CartPole task worlds at reset, side view of the whole rail")

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config
+from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import mountaincar as kernels
 from saft_warp.render import Camera, Prop
-from saft_warp.scenes import Scene, register_scene
 from saft_warp.settings import setting
 
 # The car moves in the plane y = 0; the flag and the hill lie behind it at y = hill_depth / 2 and hill_depth.
@@ -28,7 +28,7 @@ CAR_PLANE_Y = 0.0
 
 
 @dataclass
-class MountainCarConfig:
+class MountainCarConfig(TaskConfig):
     """Everything about the MountainCar task in one place."""
 
     # --- dynamics (gymnasium continuous_mountain_car.py) ---
@@ -78,7 +78,6 @@ class MountainCarConfig:
     baseline_prompt: str = setting("a car in the mountain", "VLM baseline prompt")
     positives: tuple[str, ...] = setting((), "CAL positive augmentations: none (the paper uses RLR here)")
     negatives: tuple[str, ...] = setting((), "CAL negative augmentations: none")
-    aux_loss: str = setting("rlr", "SAFT auxiliary loss")
     rlr_window: int = setting(500, "RLR window of consecutive states")
     rollout_steps: int = setting(1000, "PPO rollout steps per world")
     num_envs: int = setting(9, "worlds in the paper's runs")
@@ -87,15 +86,8 @@ class MountainCarConfig:
         (-1.0, 0.9), "(R_min, R_max) of the ground truth for pretraining: x + 0.3 in [-0.9, 0.9], minus up to "
                      "0.1 for |a| <= 1")
 
-    # --- running ---
-    validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
-    render_depth_and_ids: bool = setting(False, "renders also write .depth and .shape_ids (else they stay inf "
-                                                "and -1; the VLM needs only .pixels)")
-    graph_capture: bool | None = setting(None, "replay the step and renders as graphs (None: on CUDA only)")
-    log_metrics: bool = setting(True, "put per-step means (gt reward, fraction at the goal) in extras['log']")
-
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         if not self.min_position < self.goal_position <= self.max_position:
             raise ValueError("need min_position < goal_position <= max_position")
         if not self.min_position <= self.reset_low <= self.reset_high <= self.max_position:
@@ -206,11 +198,3 @@ def _box_triangles() -> np.ndarray:
     """Triangles of a box whose 8 corners are indexed 4 * z + 2 * x + y (z, x, y in {0, 1})."""
     faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     return np.array([t for a, b, c, d in faces for t in ((a, b, c), (a, c, d))], dtype=np.int32)
-
-
-@register_scene("mountaincar")
-def mountaincar_scene(num_envs: int, device=None, seed: int = 0) -> Scene:
-    """The task's worlds in their reset states, from its side camera (for the renderer's command line)."""
-    env = MountainCarEnv(MountainCarConfig(), num_envs, wp.get_device(device), seed)
-    return Scene(env.model, env.state, [env._cameras()["side"]], env._props(),
-                 "MountainCar task worlds at reset: hill, car, goal flag")

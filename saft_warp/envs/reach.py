@@ -39,8 +39,10 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config
+from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import reach as kernels
+from saft_warp.render import Camera, Prop
 from saft_warp.settings import setting
 
 #: saft-warp's own Panda description (written by assets/franka/make_franka.py).
@@ -130,7 +132,7 @@ def load_robot(
 
 
 @dataclass
-class ReachConfig:
+class ReachConfig(TaskConfig):
     """Everything about the Reach task in one place."""
 
     # --- robot and physics (Isaac Lab's FrankaReachEnvCfg and FRANKA_PANDA_HIGH_PD_CFG) ---
@@ -199,21 +201,16 @@ class ReachConfig:
         ("rot:10", "rot:-10", "rot:20", "rot:-20", "rot:30", "rot:-30", "rot:40", "rot:-40"),
         "CAL positive augmentations: rotations about the image centre")
     negatives: tuple[str, ...] = setting(("past",), "CAL negatives: a past observation (soft)")
-    aux_loss: str = setting("cal", "SAFT auxiliary loss")
     rlr_window: int | None = setting(None, "RLR window: not used for Reach")
     rollout_steps: int = setting(48, "PPO rollout steps per world")
     num_envs: int = setting(64, "worlds in the paper's runs")
     pretrain_updates: int = setting(1296, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (-0.2, 0.1), "(R_min, R_max) of the ground truth for pretraining: 0.1 at the goal, about -0.2 at 1 m")
-
-    # --- running ---
-    validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
-    graph_capture: bool | None = setting(None, "replay the step and renders as graphs (None: on CUDA only)")
-    log_metrics: bool = setting(True, "put per-step means (gt reward, xy distance) in extras['log']")
+    render_depth_and_ids: bool = setting(True, "renders also write .depth and .shape_ids")
 
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         for name in ("decimation", "substeps", "goal_resample_steps", "marker_segments", "solver_iterations",
@@ -405,14 +402,12 @@ class ReachEnv(WarpVecEnv):
     # -- rendering -------------------------------------------------------------------------------------------------
     def _down_camera(self):
         """The top camera's pose above the origin: looking straight down, the robot's +x up in the image."""
-        from saft_warp.render import Camera
 
         cfg = self.cfg
         return Camera.look_at((0.0, 0.0, cfg.camera_height), (0.0, 0.0, 0.0), up=(1.0, 0.0, 0.0),
                               fov=cfg.camera_fov)
 
     def _cameras(self) -> dict:
-        from saft_warp.render import Camera
 
         n = self.num_envs
         down = self._down_camera()
@@ -423,7 +418,6 @@ class ReachEnv(WarpVecEnv):
 
     def _props(self) -> list:
         """Props 0 and 1 are the end-effector and goal discs (moved every render), 2 the table top."""
-        from saft_warp.render import Prop
 
         cfg = self.cfg
         h = cfg.table_half_size

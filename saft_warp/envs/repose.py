@@ -57,8 +57,10 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv, check_config
+from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import repose as kernels
+from saft_warp.render import Camera, Renderer, RenderSettings
 from saft_warp.settings import setting
 
 ASSET_DIR = Path(saft_warp.assets.__file__).resolve().parent / "allegro"
@@ -80,7 +82,7 @@ UP = (0.0, 0.0, 1.0)
 
 
 @dataclass
-class ReposeConfig:
+class ReposeConfig(TaskConfig):
     """Everything about the ReposeCube task in one place."""
 
     # --- hand, cube and physics ---
@@ -153,21 +155,16 @@ class ReposeConfig:
         "CAL positive augmentations: rotations about the image centre")
     negatives: tuple[str, ...] = setting(("opposite",), "CAL negatives: the opposite camera, re-rendered (hard): "
                                                         "render(camera='opposite')")
-    aux_loss: str = setting("cal", "SAFT auxiliary loss")
     rlr_window: int | None = setting(None, "RLR window: not used for ReposeCube")
     rollout_steps: int = setting(24, "PPO rollout steps per world")
     num_envs: int = setting(1024, "worlds in the paper's runs")
     pretrain_updates: int = setting(4320, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (1.0 / (math.pi + 0.1), 10.0), "(R_min, R_max) of the ground truth: pink down, pink up")
-
-    # --- running ---
-    validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
-    graph_capture: bool | None = setting(None, "replay the step and renders as graphs (None: on CUDA only)")
-    log_metrics: bool = setting(True, "put per-step means (gt reward, dtheta, cube in hand) in extras['log']")
+    render_depth_and_ids: bool = setting(True, "renders also write .depth and .shape_ids")
 
     def __post_init__(self) -> None:
-        check_config(self)
+        super().__post_init__()
         for name in ("decimation", "substeps", "solver_iterations", "ls_iterations", "nconmax", "njmax"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -305,14 +302,12 @@ def build_world(cfg: ReposeConfig) -> tuple[newton.ModelBuilder, WorldLayout]:
 
 def _down_camera(target: np.ndarray, distance: float, fov: float):
     """Straight down at ``target`` from ``distance`` above; the fingers (+x) point up in the image."""
-    from saft_warp.render import Camera
 
     return Camera.look_at(target + np.array([0.0, 0.0, distance]), target, up=(1.0, 0.0, 0.0), fov=fov)
 
 
 def _up_camera(target: np.ndarray, distance: float, fov: float):
     """Straight up at ``target`` from ``distance`` below; +x up in the image, as in the top view."""
-    from saft_warp.render import Camera
 
     return Camera.look_at(target - np.array([0.0, 0.0, distance]), target, up=(1.0, 0.0, 0.0), fov=fov)
 
@@ -484,7 +479,6 @@ class ReposeCubeEnv(WarpVecEnv):
         cube_only = name == "opposite" or not self.cfg.show_hand
         if name in self._renderers or not cube_only:
             return super().renderer(name)
-        from saft_warp.render import Renderer, RenderSettings
 
         cfg, lay, n = self.cfg, self.layout, self.num_envs
         cube_bodies = np.arange(n) * lay.body_count + lay.cube_body
@@ -538,7 +532,6 @@ class CubeScene:
 
     def __init__(self, batch: int, device: str = "cuda:0", image_size: tuple[int, int] = (224, 224),
                  cfg: ReposeConfig | None = None, normalization: tuple | None = None):
-        from saft_warp.render import Renderer, RenderSettings
 
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")

@@ -11,18 +11,20 @@ that the file's settings and backbone match before loading.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+# peft after saft_warp/__init__, which keeps kernels/ from shadowing the package transformers imports
+import peft
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 __all__ = [
     "LoraSettings",
-    "import_peft",
     "attach_lora",
     "lora_layers",
     "save_adapter",
@@ -59,18 +61,12 @@ class LoraSettings:
             raise ValueError(f"learning rate must be > 0, got {self.lr!r}")
 
 
-def import_peft():
-    """``import peft`` (``saft_warp/__init__`` has already kept ``kernels/`` from shadowing transformers' import)."""
-    return importlib.import_module("peft")
-
-
 def attach_lora(visual: nn.Module, settings: LoraSettings, targets: tuple[str, ...] | str, base_name: str):
     """Inject LoRA adapters into ``visual`` in place through peft; returns the ``PeftModel`` wrapping it.
 
     ``targets`` is a list of module-name suffixes or one regular expression (peft's ``target_modules``). All
     parameters of ``visual`` other than the adapters end up frozen.
     """
-    peft = import_peft()
     config = peft.LoraConfig(
         r=settings.rank,
         lora_alpha=settings.alpha,
@@ -89,27 +85,16 @@ def attach_lora(visual: nn.Module, settings: LoraSettings, targets: tuple[str, .
 
 def lora_layers(module: nn.Module) -> list[tuple[str, nn.Module]]:
     """The peft LoRA linear layers inside ``module`` as (name, layer), in module order."""
-    peft = import_peft()
     return [(n, m) for n, m in module.named_modules() if isinstance(m, peft.tuners.lora.Linear)]
-
-
-def lora_delta(layer: nn.Module) -> torch.Tensor:
-    """The layer's weight update ``scaling * B @ A`` in float32 (out x in)."""
-    a = layer.lora_A["default"].weight
-    b = layer.lora_B["default"].weight
-    return (b.float() @ a.float()) * float(layer.scaling["default"])
 
 
 def adapter_state(wrapped) -> dict[str, torch.Tensor]:
     """The adapter tensors under peft's file keys (no Hub look-up for embedding layers)."""
-    peft = import_peft()
     return peft.get_peft_model_state_dict(wrapped, save_embedding_layers=False)
 
 
 def save_adapter(wrapped, path: str | os.PathLike, extra: dict | None = None) -> Path:
     """Write the adapters as ``<path>/adapter_model.safetensors`` with ``<path>/adapter_config.json``."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in adapter_state(wrapped).items()}
@@ -131,10 +116,6 @@ def _read_config(path: Path) -> dict:
 
 def load_adapter(wrapped, path: str | os.PathLike) -> None:
     """Load adapters saved by ``save_adapter`` into ``wrapped`` (in place), after checking they fit it."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    peft = import_peft()
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"adapter path {path} does not exist")

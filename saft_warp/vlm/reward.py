@@ -24,21 +24,22 @@ import os
 from contextlib import nullcontext
 from typing import Sequence
 
+import peft
 import torch
 import torch.nn.functional as F
 
-from .backbones import Backbone, load_backbone
-from .lora import (
+from saft_warp.vlm.backbones import load_backbone
+from saft_warp.vlm.openclip import Backbone
+from saft_warp.vlm.lora import (
     LoraSettings,
     adapter_state,
     attach_lora,
-    import_peft,
     load_adapter,
     lora_layers,
     save_adapter,
     settings_dict,
 )
-from .tower import FastPathConfig, FusedTower, GraphCache, fused_support
+from saft_warp.vlm.tower import FastPathConfig, FusedTower, GraphCache, fused_support
 
 __all__ = ["RewardModel", "load_reward_model"]
 
@@ -151,11 +152,6 @@ class RewardModel:
     def std(self) -> tuple[float, float, float]:
         """Per-channel standard deviation of the input normalisation (for the renderer)."""
         return self.backbone.std
-
-    @property
-    def embedding_dim(self) -> int:
-        """Width of the joint image-text embedding."""
-        return int(self._goal.shape[0])
 
     @property
     def goal_embedding(self) -> torch.Tensor:
@@ -355,7 +351,7 @@ class RewardModel:
         reference = adapter_state(self._peft)
         if set(state["adapter"]) != set(reference):
             raise ValueError("state's adapter keys do not match this model's adapters")
-        import_peft().set_peft_model_state_dict(self._peft, state["adapter"])
+        peft.set_peft_model_state_dict(self._peft, state["adapter"])
         self.mark_adapters_changed()
         if state.get("optimizer") is not None:
             self.optimizer().load_state_dict(state["optimizer"])

@@ -1,4 +1,4 @@
-"""``saft-tiny``: the project's own small CLIP, trained on its renders (``python -m saft_warp.vlm.train_tiny``).
+"""``saft-tiny``: the project's own small CLIP, trained on its renders (``python -m saft_warp.tiny``).
 
 An open_clip ``CLIP`` with a small custom configuration (:class:`TinyConfig`: a 4-block ViT on 64 x 64 input in
 8-pixel patches, a 3-block text tower on open_clip's default ``SimpleTokenizer``, about 4.2 M parameters), whose
@@ -6,7 +6,7 @@ fp16 weights ship in ``assets/vlm/saft-tiny.safetensors``. The file carries its 
 safetensors metadata, so it loads with nothing else on disk and no network::
 
     load_reward_model("saft-tiny", goal=..., baseline=...)                 # the shipped weights
-    load_reward_model("saft-tiny", checkpoint="my_tiny.safetensors", ...)  # a file train_tiny wrote
+    load_reward_model("saft-tiny", checkpoint="my_tiny.safetensors", ...)  # a file saft_warp.tiny wrote
 
 It is informative but imperfect by design (the paper studies such rewards): see ``assets/vlm/README.md`` for its
 data, training and zero-shot EPIC distance per task.
@@ -21,10 +21,15 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import open_clip
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 from torch import nn
 
+import saft_warp.assets
 from saft_warp.settings import setting
+from saft_warp.vlm.openclip import WeightsNotFoundError, finish, seeded
 
 __all__ = [
     "SAFT_TINY",
@@ -102,8 +107,6 @@ class TinyConfig:
 
 def default_weights_file() -> Path:
     """Where the shipped weights live: ``assets/vlm/saft-tiny.safetensors`` (package ``saft_warp.assets``)."""
-    import saft_warp.assets
-
     return Path(saft_warp.assets.__file__).resolve().parent / "vlm" / "saft-tiny.safetensors"
 
 
@@ -114,25 +117,19 @@ def weights_available(path: str | os.PathLike | None = None) -> bool:
 
 def build_model(cfg: TinyConfig, seed: int = 0) -> nn.Module:
     """A random-initialised open_clip CLIP of ``cfg`` (float32, CPU), from a fixed seed, caller's RNG untouched."""
-    from .backbones import _open_clip, _seeded
-
-    with _seeded(seed):
+    with seeded(seed):
         # The config replaces ViT-B-16's entirely (the name only picks open_clip's CLIP class and preprocessing).
-        return _open_clip().create_model("ViT-B-16", pretrained=None, **cfg.open_clip_config())
+        return open_clip.create_model("ViT-B-16", pretrained=None, **cfg.open_clip_config())
 
 
 def tokenizer(cfg: TinyConfig):
     """open_clip's default SimpleTokenizer at the model's context length."""
-    from .backbones import _open_clip
-
-    return _open_clip().get_tokenizer("ViT-B-16", context_length=cfg.context_length)
+    return open_clip.get_tokenizer("ViT-B-16", context_length=cfg.context_length)
 
 
 def save_weights(model: nn.Module, cfg: TinyConfig, path: str | os.PathLike, info: dict | None = None) -> Path:
     """Write the model's weights as fp16 safetensors with ``cfg`` (and ``info``, e.g. training figures) in the
     metadata; atomically (a temporary file in the same folder, then a rename). Returns the path."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in model.state_dict().items()}
@@ -152,8 +149,6 @@ def save_weights(model: nn.Module, cfg: TinyConfig, path: str | os.PathLike, inf
 
 def read_weights(path: str | os.PathLike) -> tuple[TinyConfig, dict[str, torch.Tensor], dict]:
     """(config, float32 state dict, metadata ``info`` dict) of a file written by :func:`save_weights`."""
-    from safetensors import SafetensorError, safe_open
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"saft-tiny weights {path} do not exist")
@@ -186,8 +181,6 @@ def load_tiny(checkpoint: str | os.PathLike | None = None, pretrained: str | Non
     """The ``saft-tiny`` :class:`~saft_warp.vlm.backbones.Backbone` from ``checkpoint`` (default: the shipped
     weights), in float32 on the CPU, frozen. Its name carries a hash of the file, so adapters saved on one
     version of the weights are refused by another."""
-    from .backbones import WeightsNotFoundError, _finish
-
     if pretrained is not None:
         raise ValueError(f"saft-tiny takes no pretrained tag (got {pretrained!r}); pass checkpoint= a weights file")
     path = Path(checkpoint) if checkpoint is not None else default_weights_file()
@@ -198,11 +191,11 @@ def load_tiny(checkpoint: str | os.PathLike | None = None, pretrained: str | Non
             raise FileNotFoundError(f"saft-tiny weights {path} do not exist")
         raise WeightsNotFoundError(
             f"the shipped saft-tiny weights are not on disk (looked at {path}). Train them with `python -m "
-            f"saft_warp.vlm.train_tiny --out {path}` (a few minutes on a GPU), or pass checkpoint= a file it wrote.")
+            f"saft_warp.tiny --out {path}` (a few minutes on a GPU), or pass checkpoint= a file it wrote.")
     cfg, state, _ = read_weights(path)
     model = build_model(cfg)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise ValueError(f"{path}: the weights do not match their own saft-tiny config: {e}") from e
-    return _finish(model, tokenizer(cfg), f"{SAFT_TINY}@{_digest(path)}", SAFT_TINY, str(path))
+    return finish(model, tokenizer(cfg), f"{SAFT_TINY}@{_digest(path)}", SAFT_TINY, str(path))

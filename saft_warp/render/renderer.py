@@ -16,321 +16,24 @@ is sampled at its centre (x + 0.5, y + 0.5) and row 0 is the top of the image.
 Command line: ``python -m saft_warp.render --scene demo --num-envs 16 --width 224 --height 224 --out grid.png``.
 """
 
+
 from __future__ import annotations
 
-import argparse
-import os
-from pathlib import Path
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
+import newton
 import numpy as np
 import torch
 import warp as wp
+from newton import GeoType, ShapeFlags
 
 from saft_warp.kernels import raster
-
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+from saft_warp.render.meshes import Mesh, flat_mesh, place, tessellate
+from saft_warp.render.types import CLIP_MEAN, CLIP_STD, DEFAULT_BACKGROUND, Camera, Prop, RenderResult, RenderSettings
 
 MIN_SIZE = 16
 MAX_SIZE = 1024
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Public configuration types
-
-
-@dataclass
-class Camera:
-    """A pinhole camera: one pose shared by all worlds (relative to each world's origin) or one pose per world."""
-
-    position: Sequence[float] | np.ndarray
-    """(3,) position relative to each world's origin, or (N, 3) world-frame positions, one per world [m]."""
-    rotation: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0, 1.0)
-    """(4,) or (N, 4) orientation quaternion in Warp's (x, y, z, w) order; the camera looks along its local -Z."""
-    fov: float = 0.8
-    """Vertical field of view [rad], in (0, pi)."""
-
-    @staticmethod
-    def look_at(eye, target, up=(0.0, 0.0, 1.0), fov: float = 0.8) -> Camera:
-        """Camera at ``eye`` looking at ``target`` with ``up`` as close to its +Y as possible; (3,) or (N, 3) each."""
-        eye = np.asarray(eye, dtype=np.float64)
-        target = np.asarray(target, dtype=np.float64)
-        up = np.asarray(up, dtype=np.float64)
-        forward = np.broadcast_to(target, np.broadcast_shapes(eye.shape, target.shape)) - eye
-        norm = np.linalg.norm(forward, axis=-1, keepdims=True)
-        if np.any(norm < 1e-9):
-            raise ValueError("Camera.look_at: eye and target coincide")
-        forward = forward / norm
-        right = np.cross(forward, np.broadcast_to(up, forward.shape))
-        rnorm = np.linalg.norm(right, axis=-1, keepdims=True)
-        if np.any(rnorm < 1e-9):
-            raise ValueError("Camera.look_at: the view direction is parallel to up")
-        right = right / rnorm
-        cam_up = np.cross(right, forward)
-        basis = np.stack([right, cam_up, -forward], axis=-1)  # columns: camera X, Y, Z in the world
-        return Camera(position=eye, rotation=_quat_from_matrix(basis), fov=fov)
-
-
-@dataclass
-class Prop:
-    """A coloured static mesh that is no Newton shape (flag, marker, terrain, table), drawn in every world."""
-
-    vertices: np.ndarray
-    """(M, 3) vertex positions in the prop's frame [m]."""
-    indices: np.ndarray
-    """(T, 3) vertex indices, counter-clockwise seen from the visible side."""
-    color: Sequence[float] = (0.8, 0.2, 0.2)
-    """(3,) RGB albedo in [0, 1]."""
-    body: int = -1
-    """Index of the body (within each world, in the order the world's builder added them) the prop moves with; -1:
-    the prop's pose is relative to the world origin."""
-    double_sided: bool = False
-    """Also draw back faces (for open surfaces such as a flag); closed meshes do not need it."""
-
-
-@dataclass
-class RenderSettings:
-    """Tuning knobs of the rasteriser; the defaults suit 64 to 224 pixel images of small scenes."""
-
-    tile_size: int = 16
-    """Edge of a screen tile in pixels (8, 16 or 32); a tile's pixels are one contiguous thread block."""
-    tile_capacity: int = 32
-    """Initial length of each tile's triangle list; grown after the first frame if a tile needs more."""
-    max_tile_capacity: int = 1024
-    """Upper bound for the automatic growth; tiles beyond the capacity fall back to testing all triangles."""
-    max_tile_list_mib: int = 2048
-    """Memory bound of the automatic growth for all tile lists together [MiB]."""
-    auto_grow: bool = True
-    """Measure the tile lists after the first frame and regrow them (once, outside the hot path) if needed."""
-    segments: int = 16
-    """Segments around spheres, capsules, cylinders, cones and ellipsoids (latitude bands: segments // 2)."""
-    near: float = 0.01
-    """Near plane distance [m]; pixels nearer than it are clipped."""
-    far: float = 1000.0
-    """Pixels whose nearest surface is farther than this along the pixel's ray show the background [m] (as
-    SensorCamera's ``max_distance``)."""
-    plane_extent: float = 2000.0
-    """Half size of the quad that stands in for an infinite plane [m]; keep it above ``far``."""
-    depth_and_ids: bool = True
-    """Keep and write ``depth`` and ``shape_ids`` (off: they are None, saving 8 bytes per pixel of memory and
-    of traffic per frame)."""
-    graph: bool | None = None
-    """Replay each frame as a captured Warp graph (one per distinct ``body_q`` buffer); None: on CUDA only."""
-
-
-@dataclass
-class RenderResult:
-    """The renderer's output buffers as torch tensors (shared with Warp; overwritten by every render)."""
-
-    rgb: torch.Tensor
-    """uint8 (V, H, W, 3)."""
-    pixels: torch.Tensor
-    """float32 or bfloat16 (V, 3, H, W): (rgb / 255 - mean) / std."""
-    depth: torch.Tensor | None
-    """float32 (V, H, W): distance along the view axis [m], inf for background; None if switched off."""
-    shape_ids: torch.Tensor | None
-    """int32 (V, H, W): Newton shape index, -1 background, -2 - k for prop k; None if switched off."""
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Host-side geometry
-
-
-def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) to unit quaternions (..., 4) in (x, y, z, w) order."""
-    m = np.asarray(m, dtype=np.float64)
-    shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    q = np.empty((m.shape[0], 4))
-    for i, r in enumerate(m):
-        tr = r[0, 0] + r[1, 1] + r[2, 2]
-        if tr > 0.0:
-            s = math.sqrt(tr + 1.0) * 2.0
-            q[i] = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s)
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2.0
-            q[i] = (0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
-        elif r[1, 1] > r[2, 2]:
-            s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2.0
-            q[i] = ((r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
-        else:
-            s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2.0
-            q[i] = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return q.reshape(*shape, 4)
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors (M, 3) by one quaternion (x, y, z, w)."""
-    xyz, w = np.asarray(q[:3], dtype=np.float64), float(q[3])
-    t = 2.0 * np.cross(xyz, v)
-    return v + w * t + np.cross(xyz, t)
-
-
-@dataclass
-class _Mesh:
-    """A tessellated surface: vertices, normals (zeros where flat), triangles and per-triangle flat-shading flags."""
-
-    vertices: np.ndarray
-    normals: np.ndarray
-    triangles: np.ndarray
-    flat: np.ndarray
-
-
-def _flat_mesh(vertices, triangles) -> _Mesh:
-    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    return _Mesh(vertices, np.zeros_like(vertices), triangles, np.ones(len(triangles), dtype=bool))
-
-
-def _box(half: np.ndarray) -> _Mesh:
-    verts, tris = [], []
-    for axis in range(3):
-        for sign in (1.0, -1.0):
-            n = np.zeros(3)
-            n[axis] = sign
-            u = np.zeros(3)
-            u[(axis + 1) % 3] = 1.0
-            v = np.cross(n, u)  # u x v = n, so (-,-), (+,-), (+,+), (-,+) runs counter-clockwise seen from outside
-            base = len(verts)
-            for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-                verts.append((n + su * u + sv * v) * half)
-            tris += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-    return _flat_mesh(verts, tris)
-
-
-def _area_preserving(segments: int) -> float:
-    """Radius factor that gives a regular polygon of ``segments`` sides the area of its circle."""
-    a = 2.0 * math.pi / segments
-    return math.sqrt(a / math.sin(a))
-
-
-def _lathe(profile: np.ndarray, segments: int) -> _Mesh:
-    """Surface of revolution about local Z. ``profile`` rows are (r, z, n_r, n_z), from bottom to top."""
-    theta = 2.0 * np.pi * np.arange(segments) / segments
-    c, s = np.cos(theta), np.sin(theta)
-    r, z, nr, nz = (profile[:, i][:, None] for i in range(4))
-    rings = len(profile)
-    verts = np.stack([r * c, r * s, np.broadcast_to(z, (rings, segments))], -1)
-    normals = np.stack([nr * c, nr * s, np.broadcast_to(nz, (rings, segments))], -1)
-    idx = np.arange(rings * segments).reshape(rings, segments)
-    tris = []
-    for i in range(rings - 1):
-        for j in range(segments):
-            v00, v01 = idx[i, j], idx[i, (j + 1) % segments]
-            v10, v11 = idx[i + 1, j], idx[i + 1, (j + 1) % segments]
-            if profile[i, 0] > 0.0:  # skip the triangle that degenerates at a pole of the profile
-                tris.append((v00, v01, v11))
-            if profile[i + 1, 0] > 0.0:
-                tris.append((v00, v11, v10))
-    return _Mesh(
-        verts.reshape(-1, 3), normals.reshape(-1, 3), np.asarray(tris, dtype=np.int64), np.zeros(len(tris), dtype=bool)
-    )
-
-
-def _disk(radius: float, z: float, segments: int, up: bool) -> _Mesh:
-    theta = 2.0 * np.pi * np.arange(segments) / segments
-    ring = np.stack([radius * np.cos(theta), radius * np.sin(theta), np.full(segments, z)], -1)
-    verts = np.vstack([[0.0, 0.0, z], ring])
-    j = np.arange(segments)
-    a, b = 1 + j, 1 + (j + 1) % segments
-    centre = np.zeros(segments, dtype=np.int64)
-    tris = np.stack([centre, a, b] if up else [centre, b, a], -1)  # counter-clockwise seen from +z if up
-    return _flat_mesh(verts, tris)
-
-
-def _merge(*meshes: _Mesh) -> _Mesh:
-    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
-    return _Mesh(
-        np.vstack([m.vertices for m in meshes]),
-        np.vstack([m.normals for m in meshes]),
-        np.vstack([m.triangles + o for m, o in zip(meshes, offsets, strict=True)]),
-        np.concatenate([m.flat for m in meshes]),
-    )
-
-
-def _sphere_profile(radius: float, bands: int, z_low: float = 0.0, z_high: float = 0.0) -> np.ndarray:
-    """Latitude profile of a sphere; with z offsets, the two hemispheres of a capsule joined by its cylinder."""
-    half = bands // 2
-    phi = np.linspace(-0.5 * np.pi, 0.5 * np.pi, 2 * half + 1)
-    rows = []
-    for k, p in enumerate(phi):
-        shift = z_low if k < half else z_high
-        if k == half:  # equator: once for a sphere, twice (bottom and top of the cylinder) for a capsule
-            if z_low != z_high:
-                rows.append((radius, z_low, 1.0, 0.0))
-            shift = z_high
-        r = 0.0 if k in (0, 2 * half) else radius * math.cos(p)
-        rows.append((r, radius * math.sin(p) + shift, math.cos(p), math.sin(p)))
-    return np.asarray(rows)
-
-
-def _tessellate(geo_type: int, scale: np.ndarray, source, segments: int, plane_extent: float) -> _Mesh:
-    """Shape-local surface of one Newton shape; raises ValueError for geometry this rasteriser does not draw."""
-    from newton import GeoType
-
-    k = _area_preserving(segments)
-    bands = max(2, segments // 2)
-    sx, sy, sz = (float(s) for s in scale)
-    if geo_type == GeoType.BOX:
-        return _box(np.abs(np.array([sx, sy, sz])))
-    if geo_type == GeoType.SPHERE:
-        return _lathe(_sphere_profile(abs(sx) * k, bands), segments)
-    if geo_type == GeoType.ELLIPSOID:
-        unit = _lathe(_sphere_profile(k, bands), segments)
-        axes = np.abs(np.array([sx, sy, sz]))
-        normals = unit.normals / axes
-        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-        return _Mesh(unit.vertices * axes, normals, unit.triangles, unit.flat)
-    if geo_type == GeoType.CAPSULE:
-        r, hh = abs(sx) * k, abs(sy)
-        return _lathe(_sphere_profile(r, bands, -hh, hh), segments)
-    if geo_type == GeoType.CYLINDER:
-        r, hh, barrel = abs(sx) * k, abs(sy), abs(sz)
-        if barrel > 0.0:  # a barrel: circular side profile of radius `barrel` through both rims
-            if barrel < hh:
-                raise ValueError(f"barrel radius {barrel} is smaller than the half height {hh}")
-            z = np.linspace(-hh, hh, bands + 1)
-            root = np.sqrt(barrel * barrel - z * z)
-            radial = r + root - math.sqrt(barrel * barrel - hh * hh)
-            n = np.stack([np.ones_like(z), z / root], -1)
-            n /= np.linalg.norm(n, axis=1, keepdims=True)
-            side = _lathe(np.stack([radial, z, n[:, 0], n[:, 1]], -1), segments)
-        else:
-            side = _lathe(np.array([(r, -hh, 1.0, 0.0), (r, hh, 1.0, 0.0)]), segments)
-        return _merge(side, _disk(r, hh, segments, up=True), _disk(r, -hh, segments, up=False))
-    if geo_type == GeoType.CONE:
-        r, hh = abs(sx) * k, abs(sy)
-        n = np.array([2.0 * hh, r]) / math.hypot(2.0 * hh, r)  # side normal in the (radial, z) plane
-        side = _lathe(np.array([(r, -hh, n[0], n[1]), (0.0, hh, n[0], n[1])]), segments)
-        return _merge(side, _disk(r, -hh, segments, up=False))
-    if geo_type == GeoType.PLANE:
-        hw = 0.5 * sx if sx > 0.0 else plane_extent
-        hl = 0.5 * sy if sy > 0.0 else plane_extent
-        return _flat_mesh([(-hw, -hl, 0.0), (hw, -hl, 0.0), (hw, hl, 0.0), (-hw, hl, 0.0)], [(0, 1, 2), (0, 2, 3)])
-    if geo_type in (GeoType.MESH, GeoType.CONVEX_MESH):
-        if source is None or not hasattr(source, "vertices") or not hasattr(source, "indices"):
-            raise ValueError("mesh shape without vertex/index data")
-        verts = np.asarray(source.vertices, dtype=np.float64).reshape(-1, 3) * np.array([sx, sy, sz])
-        tris = np.asarray(source.indices, dtype=np.int64).reshape(-1, 3)
-        if sx * sy * sz < 0.0:  # a mirroring scale flips the winding
-            tris = tris[:, ::-1]
-        return _flat_mesh(verts, tris)
-    raise ValueError(f"unsupported shape type {GeoType(geo_type).name}")
-
-
-def _place(mesh: _Mesh, xform: np.ndarray) -> _Mesh:
-    """Mesh moved by a transform (px, py, pz, qx, qy, qz, qw)."""
-    q = xform[3:7]
-    return _Mesh(_quat_rotate(q, mesh.vertices) + xform[:3], _quat_rotate(q, mesh.normals), mesh.triangles, mesh.flat)
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# The renderer
-
 
 def _as_float_array(value, name: str, width: int) -> np.ndarray:
     try:
@@ -352,6 +55,22 @@ def _pixel_dtype(pixel_dtype, device) -> type:
     if pixel_dtype not in table:
         raise ValueError(f"pixel_dtype must be float32 or bfloat16 (torch, warp or a name), got {pixel_dtype!r}")
     return table[pixel_dtype]
+
+
+class _VertexPool:
+    """Every tessellated mesh's vertices and normals in one buffer; ``add`` returns triangles indexing into it."""
+
+    def __init__(self) -> None:
+        self.vertices: list[np.ndarray] = []
+        self.normals: list[np.ndarray] = []
+        self.size = 0
+
+    def add(self, mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+        self.vertices.append(mesh.vertices)
+        self.normals.append(mesh.normals)
+        tris = mesh.triangles + self.size
+        self.size += len(mesh.vertices)
+        return tris, mesh.flat
 
 
 class Renderer:
@@ -381,7 +100,7 @@ class Renderer:
         height: int,
         cameras: Sequence[Camera],
         *,
-        background: Sequence[float] = (0.9, 0.9, 0.9),
+        background: Sequence[float] = DEFAULT_BACKGROUND,
         light_direction: Sequence[float] | None = None,
         ambient: float = 0.35,
         mean: Sequence[float] = CLIP_MEAN,
@@ -391,8 +110,6 @@ class Renderer:
         world_origins: np.ndarray | None = None,
         settings: RenderSettings | None = None,
     ):
-        import newton
-
         if not isinstance(model, newton.Model):
             raise TypeError(f"model must be a newton.Model, got {type(model).__name__}")
         self.settings = settings = settings if settings is not None else RenderSettings()
@@ -408,7 +125,24 @@ class Renderer:
         self.num_worlds = max(int(model.world_count), 1)
         if model.shape_count > 0 and getattr(model, "_has_variant_rows", False):
             raise ValueError("models with body variants (select_body_variants) are not supported")
+        self._set_shading(background, light_direction, ambient, mean, std)
+        self._pixel_wp_dtype = _pixel_dtype(pixel_dtype, self.device)
+        if world_origins is None:
+            origins = np.zeros((self.num_worlds, 3))
+        else:
+            origins = _as_float_array(world_origins, "world_origins", 3)
+            if origins.shape != (self.num_worlds, 3):
+                raise ValueError(f"world_origins must have shape ({self.num_worlds}, 3), got {origins.shape}")
+        self.props = list(props) if props is not None else []
+        self._build_geometry(model, settings)
+        self._build_cameras(cameras, origins)
+        self._origins = wp.array(origins, dtype=wp.vec3, device=self.device)
+        self._allocate_frame_buffers(settings)
 
+    # -- construction helpers ----------------------------------------------------------------------------------------
+
+    def _set_shading(self, background, light_direction, ambient, mean, std) -> None:
+        """Check and keep the background, light, ambient share and pixel normalisation."""
         background = _as_float_array(background, "background", 3)
         if background.ndim != 1 or np.any(background < 0.0) or np.any(background > 1.0):
             raise ValueError(f"background must be one RGB colour in [0, 1], got {background.tolist()}")
@@ -420,34 +154,23 @@ class Renderer:
             raise ValueError("mean and std must be 3 values each, std positive")
         if light_direction is None:
             light = np.array([-1.0, 1.0, -1.0])
-            if int(model.up_axis) != 2:
-                up = newton.Axis.Z.quat_between_axes(newton.Axis(int(model.up_axis)))
+            if int(self.model.up_axis) != 2:
+                up = newton.Axis.Z.quat_between_axes(newton.Axis(int(self.model.up_axis)))
                 light = np.array(wp.quat_rotate(up, wp.vec3(*light)))
         else:
             light = _as_float_array(light_direction, "light_direction", 3)
             if light.ndim != 1 or np.linalg.norm(light) < 1e-9:
                 raise ValueError("light_direction must be one non-zero 3-vector")
         light = light / np.linalg.norm(light)
-        self._pixel_wp_dtype = _pixel_dtype(pixel_dtype, self.device)
-
-        if world_origins is None:
-            origins = np.zeros((self.num_worlds, 3))
-        else:
-            origins = _as_float_array(world_origins, "world_origins", 3)
-            if origins.shape != (self.num_worlds, 3):
-                raise ValueError(f"world_origins must have shape ({self.num_worlds}, 3), got {origins.shape}")
-        self.props = list(props) if props is not None else []
-        self._build_geometry(model, settings)
-        self._build_cameras(cameras, origins)
-
         self._background = wp.vec3(*background)
         self._ambient = float(ambient)
         self._light = wp.vec3(*light)
         self._mean = wp.vec3(*mean)
         self._inv_std = wp.vec3(*(1.0 / std))
 
+    def _allocate_frame_buffers(self, settings: RenderSettings) -> None:
+        """Per-triangle records, tile lists and the output images, allocated once for every frame."""
         dev = self.device
-        self._origins = wp.array(origins, dtype=wp.vec3, device=dev)
         ts = settings.tile_size
         self._tiles_x = (self.width + ts - 1) // ts
         self._tiles_y = (self.height + ts - 1) // ts
@@ -482,8 +205,6 @@ class Renderer:
         self._event = wp.Event(dev) if dev.is_cuda else None
         self._use_graph = dev.is_cuda if settings.graph is None else bool(settings.graph)
 
-    # -- construction helpers ----------------------------------------------------------------------------------------
-
     @staticmethod
     def _check_settings(s: RenderSettings) -> None:
         if s.tile_size not in (8, 16, 32):
@@ -501,62 +222,58 @@ class Renderer:
 
     def _build_geometry(self, model, settings: RenderSettings) -> None:
         """Tessellate visible shapes and props into one vertex pool, and lay out triangles world by world."""
-        from newton import GeoType, ShapeFlags
+        pool = _VertexPool()
+        parts = self._shape_parts(model, settings, pool) + self._prop_parts(model, pool)
+        if not parts:
+            raise ValueError("the model has no visible shapes and no props were given: nothing to render")
+        self._upload_triangles(parts, pool)
 
-        n_worlds = self.num_worlds
+    def _shape_parts(self, model, settings: RenderSettings, pool: _VertexPool) -> list[tuple]:
+        """One part per visible Newton shape: (world, body, prop_slot, color, shape_id, flags, triangles, flat)."""
         n_shapes = int(model.shape_count)
-        shape_type = model.shape_type.numpy() if n_shapes else np.zeros(0, dtype=np.int32)
-        shape_flags = model.shape_flags.numpy() if n_shapes else np.zeros(0, dtype=np.int32)
-        shape_world = model.shape_world.numpy() if n_shapes else np.zeros(0, dtype=np.int32)
-        shape_body = model.shape_body.numpy() if n_shapes else np.zeros(0, dtype=np.int32)
-        shape_scale = model.shape_scale.numpy().astype(np.float64) if n_shapes else np.zeros((0, 3))
-        shape_xform = model.shape_transform.numpy().astype(np.float64) if n_shapes else np.zeros((0, 7))
-        shape_color = (
-            model.shape_color.numpy() if n_shapes and model.shape_color is not None else np.full((n_shapes, 3), 0.7)
-        )
-        opacity = model.shape_opacity.numpy() if n_shapes and model.shape_opacity is not None else np.ones(n_shapes)
-        visible = ((shape_flags & int(ShapeFlags.VISIBLE)) != 0) & (opacity > 0.0)
+        if not n_shapes:
+            return []
+        shape_type = model.shape_type.numpy()
+        shape_world = model.shape_world.numpy()
+        shape_body = model.shape_body.numpy()
+        shape_scale = model.shape_scale.numpy().astype(np.float64)
+        shape_xform = model.shape_transform.numpy().astype(np.float64)
+        shape_color = model.shape_color.numpy() if model.shape_color is not None else np.full((n_shapes, 3), 0.7)
+        opacity = model.shape_opacity.numpy() if model.shape_opacity is not None else np.ones(n_shapes)
+        visible = ((model.shape_flags.numpy() & int(ShapeFlags.VISIBLE)) != 0) & (opacity > 0.0)
 
-        pool_v, pool_n = [], []
-        pool_size = 0
         templates: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # key -> (triangles into the pool, flat flags)
-
-        def add_to_pool(mesh: _Mesh) -> tuple[np.ndarray, np.ndarray]:
-            nonlocal pool_size
-            pool_v.append(mesh.vertices)
-            pool_n.append(mesh.normals)
-            tris = mesh.triangles + pool_size
-            pool_size += len(mesh.vertices)
-            return tris, mesh.flat
-
-        local_cache: dict[tuple, _Mesh] = {}
-        parts = []  # (world, body, prop_slot, color, shape_id, flags, triangles, flat)
+        local_cache: dict[tuple, Mesh] = {}
+        parts = []
         for s in np.nonzero(visible)[0]:
             t = int(shape_type[s])
             src = model.shape_source[s] if s < len(model.shape_source) else None
             key_local = (t, tuple(shape_scale[s]), id(src))
             if key_local not in local_cache:
                 try:
-                    local_cache[key_local] = _tessellate(
-                        t, shape_scale[s], src, settings.segments, settings.plane_extent
-                    )
+                    local_cache[key_local] = tessellate(t, shape_scale[s], src, settings.segments,
+                                                        settings.plane_extent)
                 except ValueError as exc:
                     label = model.shape_label[s] if s < len(model.shape_label) else f"shape_{s}"
                     name = GeoType(t).name if t in GeoType._value2member_map_ else str(t)
                     raise ValueError(f"shape {s} ({label!r}, type {name}) cannot be rendered: {exc}") from None
             key = (*key_local, tuple(shape_xform[s]))
             if key not in templates:
-                templates[key] = add_to_pool(_place(local_cache[key_local], shape_xform[s]))
+                templates[key] = pool.add(place(local_cache[key_local], shape_xform[s]))
             tris, flat = templates[key]
             world = int(shape_world[s]) if int(model.world_count) > 0 else -1
             parts.append((world, int(shape_body[s]), -1, shape_color[s], int(s), 0, tris, flat))
+        return parts
 
-        n_props = len(self.props)
+    def _prop_parts(self, model, pool: _VertexPool) -> list[tuple]:
+        """One part per (world, prop), checked; a prop with a body rides that body of each world."""
+        n_worlds, n_props = self.num_worlds, len(self.props)
         body_world = model.body_world.numpy() if model.body_count else np.zeros(0, dtype=np.int32)
         if n_worlds == 1 and not np.any(body_world == 0):
             body_world = np.where(body_world == -1, 0, body_world)  # a single world built without replicate
         by_world = np.argsort(body_world, kind="stable")  # body indices grouped by world, in builder order
         world_first = np.searchsorted(body_world[by_world], np.arange(n_worlds + 1))
+        parts = []
         for k, prop in enumerate(self.props):
             if not isinstance(prop, Prop):
                 raise TypeError(f"props[{k}] must be a saft_warp.render.Prop, got {type(prop).__name__}")
@@ -572,7 +289,9 @@ class Renderer:
             color = _as_float_array(prop.color, f"props[{k}].color", 3)
             if color.ndim != 1 or np.any(color < 0.0) or np.any(color > 1.0):
                 raise ValueError(f"props[{k}].color must be one RGB colour in [0, 1]")
-            tris, flat = add_to_pool(_flat_mesh(verts, idx))
+            if prop.body < -1:
+                raise ValueError(f"props[{k}].body must be -1 or a body index, got {prop.body}")
+            tris, flat = pool.add(flat_mesh(verts, idx))
             flags = int(raster.DOUBLE_SIDED) if prop.double_sided else 0
             for w in range(n_worlds):
                 body = -1
@@ -581,14 +300,13 @@ class Renderer:
                     if prop.body >= count:
                         raise ValueError(f"props[{k}].body = {prop.body} but world {w} has {count} bodies")
                     body = int(by_world[world_first[w] + prop.body])
-                elif prop.body != -1:
-                    raise ValueError(f"props[{k}].body must be -1 or a body index, got {prop.body}")
                 parts.append((w, body, w * n_props + k, color, -2 - k, flags, tris, flat))
+        return parts
 
-        if not parts:
-            raise ValueError("the model has no visible shapes and no props were given: nothing to render")
-
-        # Triangles grouped by world (each world's parts in shape order, then its props), global ones at the end.
+    def _upload_triangles(self, parts: list[tuple], pool: _VertexPool) -> None:
+        """Triangles grouped by world (each world's parts in shape order, then its props), global ones at the end,
+        with their parts' bodies, props, colours and ids, as device arrays."""
+        n_worlds, n_props = self.num_worlds, len(self.props)
         order = sorted(range(len(parts)), key=lambda i: (parts[i][0] < 0, parts[i][0], i))
         tri_verts, tri_code = [], []
         world_count = np.zeros(n_worlds, dtype=np.int64)
@@ -609,8 +327,8 @@ class Renderer:
         self.triangle_count = int(world_count.sum() + global_count)
 
         dev = self.device
-        self._vert_pos = wp.array(np.vstack(pool_v), dtype=wp.vec3, device=dev)
-        self._vert_nrm = wp.array(np.vstack(pool_n), dtype=wp.vec3, device=dev)
+        self._vert_pos = wp.array(np.vstack(pool.vertices), dtype=wp.vec3, device=dev)
+        self._vert_nrm = wp.array(np.vstack(pool.normals), dtype=wp.vec3, device=dev)
         self._tri_verts = wp.array(np.vstack(tri_verts).astype(np.int32), dtype=wp.vec3i, device=dev)
         self._tri_code = wp.array(np.concatenate(tri_code).astype(np.int32), dtype=wp.int32, device=dev)
         self._world_tri_start = wp.array(world_start.astype(np.int32), dtype=wp.int32, device=dev)
@@ -841,44 +559,3 @@ def image_grid(rgb: torch.Tensor | np.ndarray, columns: int | None = None, pad: 
         grid[pad + r * (h + pad) : pad + r * (h + pad) + h, pad + c * (w + pad) : pad + c * (w + pad) + w] = images[i]
     return grid
 
-
-def main(argv: Sequence[str] | None = None) -> None:
-    from saft_warp import scenes
-
-    parser = argparse.ArgumentParser(description="Render every world of a scene into one PNG grid.")
-    parser.add_argument("--scene", default="demo", help=f"scene name: {', '.join(sorted(scenes.SCENES))}")
-    parser.add_argument("--num-envs", type=int, default=16, help="number of worlds")
-    parser.add_argument("--width", type=int, default=224)
-    parser.add_argument("--height", type=int, default=224)
-    parser.add_argument("--device", default=None, help="Warp device (default: cuda:0 if available, else cpu)")
-    parser.add_argument("--out", default="grid.png", help="output PNG")
-    args = parser.parse_args(argv)
-
-    import imageio.v3 as iio
-
-    from saft_warp import envs
-
-    device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
-    try:
-        if args.scene not in scenes.SCENES and args.scene in envs.tasks():
-            # A task without a registered scene (its camera follows the robot): render the env's own view.
-            env = envs.make(args.scene, args.num_envs, device=device, image_size=(args.height, args.width))
-            res, views = env.render(), args.num_envs
-        else:
-            scene = scenes.build_scene(args.scene, args.num_envs, device=device)
-            renderer = Renderer(scene.model, args.width, args.height, cameras=scene.cameras, props=scene.props)
-            res, views = renderer.render(scene.state), renderer.num_views
-    except (ValueError, TypeError) as err:
-        parser.error(str(err))
-    out = Path(args.out)
-    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
-    iio.imwrite(tmp, image_grid(res.rgb))
-    os.replace(tmp, out)
-    print(f"wrote {args.out}: {views} views of {args.width}x{args.height} ({args.scene})")
-
-
-if __name__ == "__main__":
-    # Run the imported module's main, so that scenes and this CLI share one Camera/Prop class (not __main__'s).
-    from saft_warp.render import main as _main
-
-    _main()

@@ -1,7 +1,8 @@
 """Scenes the renderer's command line and benchmark can build by name.
 
-``SCENES`` maps a name to a builder ``fn(num_envs, device=None, **kwargs) -> Scene``; tasks add theirs with
-``@register_scene("name")`` in ``saft_warp/envs/<name>.py``, which :func:`build_scene` imports on demand. Built in:
+``SCENES`` maps a name to a builder ``fn(num_envs, device=None, **kwargs) -> Scene``; more are added with
+``@register_scene("name")``. (The tasks are not scenes: the command line renders them through ``saft_warp.envs``.)
+Built in:
 
 - ``demo``: a small articulated arm on a pedestal per world, drawing every supported shape type (box, sphere, capsule,
   cylinder, cone, ellipsoid, mesh, ground plane) plus two props (a flag and a marker riding the end effector), each
@@ -13,15 +14,15 @@
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import newton
 import numpy as np
 import warp as wp
 
-from saft_warp.render import Camera, Prop
+from saft_warp.render.types import Camera, Prop
 
 
 @dataclass
@@ -56,17 +57,7 @@ def register_scene(name: str):
 
 
 def build_scene(name: str, num_envs: int, device=None, **kwargs) -> Scene:
-    """Build the scene registered as ``name`` with ``num_envs`` worlds.
-
-    A name not registered yet is looked up in ``saft_warp.envs.<name>``, where a task registers its own scene when
-    its module is imported.
-    """
-    if name not in SCENES and isinstance(name, str) and name.isidentifier():
-        try:
-            importlib.import_module(f"saft_warp.envs.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"saft_warp.envs.{name}":
-                raise
+    """Build the scene registered as ``name`` with ``num_envs`` worlds."""
     if name not in SCENES:
         raise ValueError(f"unknown scene {name!r}; known: {', '.join(sorted(SCENES))}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -75,8 +66,6 @@ def build_scene(name: str, num_envs: int, device=None, **kwargs) -> Scene:
 
 
 def _posed_state(model, joint_q: np.ndarray):
-    import newton
-
     q = wp.array(joint_q.astype(np.float32).reshape(-1), dtype=wp.float32, device=model.device)
     state = model.state()
     newton.eval_fk(model, q, model.joint_qd, state)
@@ -84,8 +73,6 @@ def _posed_state(model, joint_q: np.ndarray):
 
 
 def _octahedron(radius: float):
-    import newton
-
     v = np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)], dtype=np.float32) * radius
     f = [(0, 2, 4), (2, 1, 4), (1, 3, 4), (3, 0, 4), (2, 0, 5), (1, 2, 5), (3, 1, 5), (0, 3, 5)]
     return newton.Mesh(v, np.asarray(f, dtype=np.int32).reshape(-1), compute_inertia=False)
@@ -93,8 +80,6 @@ def _octahedron(radius: float):
 
 @register_scene("demo")
 def demo_scene(num_envs: int, device=None, seed: int = 0) -> Scene:
-    import newton
-
     arm = newton.ModelBuilder()
     arm.add_shape_box(-1, xform=wp.transform((0.0, 0.0, 0.1), wp.quat_identity()), hx=0.3, hy=0.3, hz=0.1,
                       color=(0.35, 0.35, 0.4))
@@ -154,8 +139,6 @@ def demo_scene(num_envs: int, device=None, seed: int = 0) -> Scene:
 
 
 def _cartpole_model(num_envs: int, device=None):
-    import newton
-
     cp = newton.ModelBuilder()
     cp.add_shape_box(-1, xform=wp.transform((0.0, 0.0, 1.0), wp.quat_identity()), hx=2.5, hy=0.02, hz=0.02,
                      color=(0.45, 0.45, 0.5))  # the rail
