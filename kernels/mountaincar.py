@@ -1,5 +1,6 @@
 """MountainCar task kernel: gymnasium's MountainCarContinuous-v0 transition, reward, masked reset, observation and
-the car's pose for the renderer, one thread per world, in a single launch per step."""
+the car's pose for the renderer, one thread per world, in a single launch per step. ``at_goal[w]`` is the step of
+the episode at which world w's car reached the goal (0: not yet); once there the car is held."""
 
 import warp as wp
 
@@ -38,6 +39,7 @@ def mountaincar_step(
     car_depth: float,
     obs: wp.array2d[float],
     reward: wp.array[float],
+    ended_goal_step: wp.array[wp.int32],
     done: wp.array[wp.int32],
     time_out: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
@@ -59,13 +61,15 @@ def mountaincar_step(
             if x == min_position and v < 0.0:
                 v = 0.0
             if x >= goal_position and v >= goal_velocity:
-                at_goal[w] = 1
+                at_goal[w] = length + 1  # the step of the episode that reached it
         reward[w] = (x + reward_offset) - action_cost * a * a
         length = length + 1
         finished = length >= max_episode_length
         # Episodes end by time only, so every done is a time-out.
         done[w] = wp.where(finished, 1, 0)
         time_out[w] = wp.where(finished, 1, 0)
+        # For the success metric: the step an ending episode reached the goal at (0: never), -1 for the others.
+        ended_goal_step[w] = wp.where(finished, at_goal[w], -1)
     if finished:
         rng = rng_state[w]
         if mode == MODE_RESEED_ALL:
@@ -77,7 +81,7 @@ def mountaincar_step(
         length = 0
         at_goal[w] = 0
     if mode == MODE_STATE_SET:
-        at_goal[w] = wp.where(x >= goal_position and v >= goal_velocity, 1, 0)
+        at_goal[w] = wp.where(x >= goal_position and v >= goal_velocity, wp.max(length, 1), 0)
     state[w, 0] = x
     state[w, 1] = v
     episode_length[w] = length

@@ -4,8 +4,8 @@ gloo on the CPU).
     torchrun --nproc_per_node=2 -m saft_warp.train --distributed --num-envs 2048 ...
 
 Each rank simulates, renders and scores its own share of the worlds. PPO's gradients are averaged by rsl-rl's
-own multi-GPU code (``PPO.reduce_parameters``), which :class:`DistributedRunner` switches on for a process group
-initialised here (rsl-rl's runner would otherwise insist on NCCL and ``cuda:{LOCAL_RANK}``). The LoRA adapters'
+own multi-GPU code (``PPO.reduce_parameters``), which ``saft_warp.rl.ppo.DistributedRunner`` switches on for a
+process group initialised here (rsl-rl's runner would otherwise insist on NCCL and ``cuda:{LOCAL_RANK}``). The LoRA adapters'
 gradients are averaged in each SAFT update (:func:`average_gradients`), so the adapters stay identical on
 every rank. Nothing here runs unless ``--distributed`` is given: single-process runs are unchanged.
 """
@@ -18,7 +18,6 @@ from typing import Iterable
 
 import torch
 import torch.distributed as dist
-from rsl_rl.runners import OnPolicyRunner
 
 
 @dataclass(frozen=True)
@@ -121,26 +120,3 @@ def broadcast_tensors(tensors: Iterable[torch.Tensor], src: int = 0) -> None:
         return
     for t in tensors:
         dist.broadcast(t.data, src=src)
-
-
-class DistributedRunner(OnPolicyRunner):
-    """rsl-rl's runner on a process group that is already initialised (any backend, CPU or CUDA).
-
-    It only replaces ``_configure_multi_gpu``: rsl-rl then averages PPO's gradients (``reduce_parameters``),
-    synchronises the KL-adapted learning rate and broadcasts the parameters at each ``learn()``, as it ships.
-    """
-
-    def _configure_multi_gpu(self) -> None:
-        rank = current()
-        self.gpu_world_size = rank.world_size
-        self.gpu_global_rank = rank.rank
-        self.gpu_local_rank = rank.local_rank
-        self.is_distributed = rank.world_size > 1
-        if not self.is_distributed:
-            self.cfg["multi_gpu"] = None
-            return
-        if str(self.device).startswith("cuda") and str(self.device) != f"cuda:{rank.local_rank}":
-            raise ValueError(f"device {self.device} does not match cuda:{rank.local_rank} of local rank "
-                             f"{rank.local_rank}")
-        self.cfg["multi_gpu"] = {"global_rank": rank.rank, "local_rank": rank.local_rank,
-                                 "world_size": rank.world_size}

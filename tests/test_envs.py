@@ -16,7 +16,6 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 import saft_warp.envs as envs
-from saft_warp.envs.base import Mode
 
 DEVICE = "cpu"
 TASKS = ("cartpole", "mountaincar")
@@ -246,7 +245,8 @@ def test_mountaincar_matches_gymnasium_step_by_step():
     """Each step's transition equals gymnasium's from the same state within float32 rounding (2 ulp of the
     update's operands): the kernel works in float32 throughout, while gymnasium evaluates cos in float64 and mixes
     Python floats in where it clips. Half the worlds pump energy (a = sign(v)) so that the wall and the goal
-    are reached."""
+    are reached. Actions beyond [-1, 1] are clipped before the dynamics, and the action penalty of the ground
+    truth is gymnasium's own reward term for the clipped action."""
     n, steps = 16, 400
     env = make("mountaincar", num_envs=n, seed=5)
     assert gymnasium.spec("MountainCarContinuous-v0").max_episode_steps == env.max_episode_length
@@ -266,9 +266,10 @@ def test_mountaincar_matches_gymnasium_step_by_step():
         pump = np.where(before[:, 1:] >= 0, 1.0, -1.0) * rng.uniform(0.6, 1.6, size=(n, 1))
         actions[n // 2:] = pump[n // 2:].astype(np.float32)
         env.step(torch.from_numpy(actions))
+        clipped = np.clip(actions, -1.0, 1.0)
         after = env.state_vector().numpy()
         rewards = env.gt_reward().numpy()
-        ground_truth = (after[:, 0] + 0.3) - 0.1 * actions[:, 0] ** 2
+        ground_truth = (after[:, 0] + 0.3) - 0.1 * clipped[:, 0] ** 2
         np.testing.assert_allclose(rewards, ground_truth, rtol=1e-6, atol=1e-7)
         for w in range(n):
             if goal_state[w] is not None:
@@ -276,20 +277,22 @@ def test_mountaincar_matches_gymnasium_step_by_step():
                 assert np.array_equal(after[w], goal_state[w])
                 continue
             reference[w].state = before[w].copy()
-            expected, _, terminated, _, _ = reference[w].step(actions[w])
+            expected, gym_reward, terminated, _, _ = reference[w].step(clipped[w])
+            penalty = gym_reward - (100.0 if terminated else 0.0)  # gymnasium's -0.1 a^2, fed the clipped action
+            assert rewards[w] == pytest.approx(after[w, 0] + 0.3 + penalty, rel=1e-5, abs=1e-6)
             # float32 rounding of each update's operands: v + (force * power - gravity cos 3x), then x + v.
             v_ulp = np.spacing(np.float32(max(abs(before[w, 1]), abs(expected[1]), 0.0015 + 0.0025)))
             x_ulp = np.spacing(np.float32(max(abs(before[w, 0]), abs(expected[0]))))
             assert abs(after[w, 1] - expected[1]) <= 2 * v_ulp, (w, after[w], expected)
             assert abs(after[w, 0] - expected[0]) <= 2 * x_ulp + 2 * v_ulp, (w, after[w], expected)
-            free_state, *_ = free[w].step(actions[w])
+            free_state, *_ = free[w].step(clipped[w])
             # Run freely from the same start, the two drift apart only by accumulated rounding.
             np.testing.assert_allclose(after[w], free_state, rtol=0, atol=1e-4)
             if expected[0] == -1.2 and expected[1] == 0.0:
                 wall_stops += 1
             if terminated:
                 goal_state[w] = after[w].copy()
-                assert env.at_goal()[w] == 1
+                assert bool(env.at_goal()[w])
     assert wall_stops > 0, "no world hit the left wall: the wall rule went untested"
     assert sum(g is not None for g in goal_state) >= 2, "too few worlds reached the goal"
 

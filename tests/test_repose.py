@@ -14,7 +14,8 @@ import warp as wp
 
 from saft_warp import envs
 from saft_warp.envs import repose
-from saft_warp.envs.repose import CubeScene, ReposeConfig, pink_up_angle, random_orientations
+from saft_warp.envs.repose import ReposeConfig
+from saft_warp.envs.repose_cube import CubeScene, pink_up_angle, random_orientations
 
 SIZE = (64, 64)
 

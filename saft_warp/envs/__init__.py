@@ -13,7 +13,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from saft_warp.envs.base import WarpVecEnv, replace_config
+from saft_warp import devices
+from saft_warp.envs.base import MAX_SEED, WarpVecEnv, replace_config
 
 # name -> (module, environment class, config class); modules are imported on first use.
 _TASKS: dict[str, tuple[str, str, str]] = {
@@ -41,14 +42,16 @@ def task_config(task: str, **overrides: Any) -> Any:
     return replace_config(cfg_type(), overrides, task)
 
 
-def make(task: str, num_envs: int, device: str = "cuda:0", seed: int = 0,
+def make(task: str, num_envs: int, device: str = "auto", seed: int = 0,
          image_size: tuple[int, int] = (224, 224), normalization: tuple[Any, Any] | None = None,
          **overrides: Any) -> WarpVecEnv:
-    """Build ``num_envs`` worlds of ``task`` on ``device``; ``image_size`` is (height, width) of renders;
+    """Build ``num_envs`` worlds of ``task`` on ``device`` (``auto``: CUDA when present, else the CPU);
+    ``image_size`` is (height, width) of renders;
     ``normalization`` the (mean, std) of ``render().pixels`` (a reward model's own; default CLIP's);
     ``overrides`` replace fields of the task's config dataclass (an unknown field is a ValueError)."""
     cfg = task_config(task, **overrides)
     module, env_class, _ = _lookup(task)
+    device = devices.resolve(device) if device in ("auto", "cpu") or str(device).startswith("cuda") else device
     return getattr(importlib.import_module(module), env_class)(cfg, num_envs, device, seed, image_size, normalization)
 
 
@@ -58,4 +61,4 @@ def _lookup(task: Any) -> tuple[str, str, str]:
     return _TASKS[task]
 
 
-__all__ = ["WarpVecEnv", "make", "register", "task_config", "tasks"]
+__all__ = ["MAX_SEED", "WarpVecEnv", "make", "register", "task_config", "tasks"]

@@ -66,6 +66,30 @@ def _check_image_size(image_size: Any) -> tuple[int, int]:
     return height, width
 
 
+class SuccessSums:
+    """Sums of per-world quantities over the steps since the last read, on the device: ``add`` costs no host sync,
+    ``means`` one."""
+
+    def __init__(self, names: tuple[str, ...], device: torch.device | str) -> None:
+        self.names = names
+        self.sums = torch.zeros(len(names), dtype=torch.float64, device=device)
+        self.count = torch.zeros((), dtype=torch.float64, device=device)
+
+    def add(self, *values: torch.Tensor) -> None:
+        """One step: each of ``values`` is (num_envs,), in the order of ``names``."""
+        for i, v in enumerate(values):
+            self.sums[i] += v.sum()
+        self.count += values[0].numel()
+
+    def means(self) -> dict[str, float]:
+        """Mean of each quantity over every (world, step) added (NaN when none), then start anew."""
+        count = float(self.count)
+        out = {n: float(v) / count if count else float("nan") for n, v in zip(self.names, self.sums.tolist())}
+        self.sums.zero_()
+        self.count.zero_()
+        return out
+
+
 class WarpVecEnv(VecEnv):
     """Base of the tasks: ``num_envs`` worlds stepped together on one Warp device.
 
@@ -115,6 +139,9 @@ class WarpVecEnv(VecEnv):
             self._build()
 
         self._actions_t = wp.to_torch(self._actions)
+        self._action_size = torch.zeros_like(self._actions_t)
+        self._action_over = torch.zeros(self._actions_t.shape, dtype=torch.bool, device=self._actions_t.device)
+        self._success_steps = 0
         self._obs_dicts = tuple(
             TensorDict({"policy": wp.to_torch(o)}, batch_size=[n], device=self.device) for o in self._obs
         )
@@ -164,6 +191,29 @@ class WarpVecEnv(VecEnv):
         """Per-step metrics for ``extras["log"]``: fresh 0-d tensors, since rsl-rl's logger keeps them."""
         return {"Task/gt_reward": self._reward_t.mean()}
 
+    def consistent(self, dones: torch.Tensor) -> torch.Tensor:
+        """(num_envs,) bool: worlds whose last ground-truth reward describes the state they show now (a world
+        just reset shows its new episode's first state, while its reward was the old episode's last)."""
+        return dones == 0
+
+    #: Whether :meth:`expert_action` is a scripted policy that does the task.
+    has_expert = False
+
+    def expert_action(self) -> torch.Tensor:
+        """A scripted policy's actions for the current state, (num_envs, num_actions) (tasks with ``has_expert``):
+        the policy half of an evaluation set where no policy trained on the ground truth is at hand."""
+        raise NotImplementedError(f"task {type(self).__name__} has no scripted expert")
+
+    #: Names :meth:`read_success` returns, the headline first (shown on the progress bar).
+    success_keys: tuple[str, ...] = ()
+
+    def _track_success(self) -> None:
+        """Add this step to the task's success sums (device ops only: no host sync, no allocation)."""
+
+    def read_success(self) -> dict[str, float]:
+        """The task's success metrics since the last call (one host read), then start anew."""
+        return {}
+
     # ------------------------------------------------------------------------------------------------------------
     # VecEnv interface
     # ------------------------------------------------------------------------------------------------------------
@@ -198,12 +248,24 @@ class WarpVecEnv(VecEnv):
         episode ended (on the device) and return ``(obs, rewards, dones, extras)``; ``rewards`` is the ground
         truth, ``dones`` are all time-outs (early stopping is disabled, as in the paper)."""
         self._check_actions(actions)
+        limit = self.cfg.action_limit
         with self._torch_order():
+            # Actions outside the action space are clipped before the dynamics, as Stable-Baselines3 and Isaac
+            # Lab's clip_actions do, so the ground truth sees the action applied; with validation off, NaN
+            # applies as 0 and +-inf as the bound.
+            self._action_size.copy_(actions).abs_()
+            torch.gt(self._action_size, limit, out=self._action_over)
             self._actions_t.copy_(actions)
+            torch.nan_to_num_(self._actions_t, nan=0.0, posinf=limit, neginf=-limit).clamp_(-limit, limit)
         target = 1 - self._current
         self._run(Mode.STEP, target)
         self._current = target
-        extras = {"time_outs": self._time_out_t, "log": self._log_metrics() if self.cfg.log_metrics else {}}
+        self._track_success()
+        log = {}
+        if self.cfg.log_metrics:
+            log = self._log_metrics()
+            log["Task/clipped_actions"] = self._action_over.float().mean()
+        extras = {"time_outs": self._time_out_t, "log": log}
         return self._obs_dicts[target], self._reward_t, self._done_t, extras
 
     # ------------------------------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
 from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import cartpole as kernels
 from saft_warp.render import Camera
@@ -51,6 +51,9 @@ class CartPoleConfig(TaskConfig):
                                         "stiffness 0, damping 10)")
     action_scale: float = setting(100.0, "cart effort per unit action [N]")
     effort_limit: float = setting(400.0, "largest cart effort [N] (Isaac Lab effort_limit_sim)")
+    action_limit: float = setting(4.0, "actions are clipped to +-this: effort_limit / action_scale, where Isaac Lab's "
+                                       "actuator saturates (its cartpole does not clip actions)", low=0.0,
+                                  low_open=True)
     reset_angle_range: float = setting(0.125 * math.pi, "reset pole angle uniform in +-this [rad]; the cart "
                                                         "starts centred and everything at rest")
     upright_angle_deg: float = setting(12.0, "success metric: the pole counts as upright within +-this [deg]")
@@ -145,6 +148,7 @@ class CartPoleEnv(WarpVecEnv):
         self.control = self.model.control()
         self._upright = wp.zeros(n, dtype=wp.float32)
         self._upright_t = wp.to_torch(self._upright)
+        self._success = SuccessSums(self.success_keys, self.device)
         self._joint_q_t = wp.to_torch(self.state.joint_q).view(n, 2)
         self._joint_qd_t = wp.to_torch(self.state.joint_qd).view(n, 2)
         if self._use_graph:
@@ -180,6 +184,22 @@ class CartPoleEnv(WarpVecEnv):
     def _log_metrics(self) -> dict[str, torch.Tensor]:
         return {"Task/gt_reward": self._reward_t.mean(), "Task/upright_fraction": self._upright_t.mean()}
 
+    has_expert = True
+
+    def expert_action(self) -> torch.Tensor:
+        """State feedback that balances the pole from the task's reset angles (checked: |angle| stays small)."""
+        s = self.state_vector()
+        return (1.0 * s[:, 1] + 0.2 * s[:, 3] + 0.03 * s[:, 0] + 0.08 * s[:, 2]).clamp(-4.0, 4.0).unsqueeze(1)
+
+    success_keys = ("upright_fraction",)
+
+    def _track_success(self) -> None:
+        self._success.add(self._upright_t)
+
+    def read_success(self) -> dict[str, float]:
+        """``upright_fraction``: share of (world, step) pairs with the pole within ``upright_angle_deg`` of upright."""
+        return self._success.means()
+
     def upright(self) -> torch.Tensor:
         """1 where the pole ended the last step within ``upright_angle_deg`` of upright, else 0, (num_envs,)."""
         return self._upright_t
@@ -193,3 +213,8 @@ def _box_inertia(mass: float, size: tuple[float, float, float]) -> wp.mat33:
     """Inertia of a solid box about its centre."""
     x, y, z = size
     return wp.mat33(np.diag([y * y + z * z, x * x + z * z, x * x + y * y]) * (mass / 12.0))
+
+
+def ground_truth(cfg: CartPoleConfig, pole_velocity: torch.Tensor) -> torch.Tensor:
+    """The paper's ground truth in torch, ``-omega_pole^2`` (the task kernel computes the same)."""
+    return -pole_velocity * pole_velocity

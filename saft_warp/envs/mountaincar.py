@@ -43,7 +43,7 @@ class MountainCarConfig(TaskConfig):
     reset_high: float = setting(-0.4, "see reset_low")
     episode_length: int = setting(999, "steps per episode (gymnasium's time limit), ended by time only")
 
-    # --- ground truth (x + reward_offset) - action_cost a^2, with the raw action as gymnasium's penalty ---
+    # --- ground truth (x + reward_offset) - action_cost a^2, a the action applied (clipped to [-1, 1]) ---
     reward_offset: float = setting(0.3, "added to the position in the ground truth")
     action_cost: float = setting(0.1, "weight of the squared action in the ground truth")
 
@@ -126,8 +126,14 @@ class MountainCarEnv(WarpVecEnv):
         self.state = self.model.state()
         self._sim_state = wp.zeros((n, 2), dtype=wp.float32)  # (x, v) per world
         self._sim_state_t = wp.to_torch(self._sim_state)
-        self._at_goal = wp.zeros(n, dtype=wp.int32)
+        self._at_goal = wp.zeros(n, dtype=wp.int32)  # the step the goal was reached at in this episode, 0: not yet
         self._at_goal_t = wp.to_torch(self._at_goal)
+        self._ended_goal_step = wp.zeros(n, dtype=wp.int32)
+        self._ended_goal_step_t = wp.to_torch(self._ended_goal_step)
+        # Success: episodes ended, those that reached the flag, and their summed steps to reach it.
+        self._episodes = torch.zeros(3, dtype=torch.float64, device=self.device)
+        self._ended = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self._reached = torch.zeros(n, dtype=torch.bool, device=self.device)
 
     def _launch(self, mode: Mode, obs: wp.array) -> None:
         cfg = self.cfg
@@ -138,7 +144,7 @@ class MountainCarEnv(WarpVecEnv):
                     cfg.min_position, cfg.max_position, cfg.goal_position, cfg.goal_velocity, cfg.reset_low,
                     cfg.reset_high, cfg.action_cost, cfg.reward_offset, cfg.hill_amplitude, cfg.hill_offset,
                     CAR_PLANE_Y],
-            outputs=[obs, self._reward, self._done, self._time_out, self.state.body_q],
+            outputs=[obs, self._reward, self._ended_goal_step, self._done, self._time_out, self.state.body_q],
         )
 
     def _write_state(self, state: torch.Tensor) -> None:
@@ -149,11 +155,35 @@ class MountainCarEnv(WarpVecEnv):
         return self._sim_state_t
 
     def at_goal(self) -> torch.Tensor:
-        """1 where the car has reached the goal in the current episode (and is held there), (num_envs,)."""
-        return self._at_goal_t
+        """True where the car has reached the goal in the current episode (and is held there), (num_envs,)."""
+        return self._at_goal_t > 0
+
+    has_expert = True
+
+    def expert_action(self) -> torch.Tensor:
+        """Energy pumping: full force along the velocity (reaches the flag in about 120 steps)."""
+        v = self.state_vector()[:, 1]
+        return torch.where(v >= 0, 1.0, -1.0).unsqueeze(1)
+
+    success_keys = ("flag_fraction", "steps_to_flag")
+
+    def _track_success(self) -> None:
+        torch.ge(self._ended_goal_step_t, 0, out=self._ended)
+        torch.gt(self._ended_goal_step_t, 0, out=self._reached)
+        self._episodes[0] += self._ended.sum()
+        self._episodes[1] += self._reached.sum()
+        self._episodes[2] += self._ended_goal_step_t.clamp(min=0).sum()
+
+    def read_success(self) -> dict[str, float]:
+        """Over the episodes that ended since the last read: ``flag_fraction``, the share that reached the flag,
+        and ``steps_to_flag``, their mean steps to reach it (NaN when none ended, or none reached it)."""
+        ended, reached, steps = self._episodes.tolist()
+        self._episodes.zero_()
+        return {"flag_fraction": reached / ended if ended else float("nan"),
+                "steps_to_flag": steps / reached if reached else float("nan")}
 
     def _log_metrics(self) -> dict[str, torch.Tensor]:
-        return {"Task/gt_reward": self._reward_t.mean(), "Task/at_goal_fraction": self._at_goal_t.float().mean()}
+        return {"Task/gt_reward": self._reward_t.mean(), "Task/at_goal_fraction": (self._at_goal_t > 0).float().mean()}
 
     def _cameras(self) -> dict:
         cfg = self.cfg
@@ -198,3 +228,10 @@ def _box_triangles() -> np.ndarray:
     """Triangles of a box whose 8 corners are indexed 4 * z + 2 * x + y (z, x, y in {0, 1})."""
     faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
     return np.array([t for a, b, c, d in faces for t in ((a, b, c), (a, c, d))], dtype=np.int32)
+
+
+def ground_truth(cfg: MountainCarConfig, position: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The ground truth in torch, ``(x + reward_offset) - action_cost a^2`` with the action clipped to the action
+    space as the dynamics apply it (the task kernel computes the same)."""
+    a = action.clamp(-cfg.action_limit, cfg.action_limit)
+    return (position + cfg.reward_offset) - cfg.action_cost * a * a

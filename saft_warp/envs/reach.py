@@ -39,7 +39,7 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
 from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import reach as kernels
 from saft_warp.render import Camera, Prop
@@ -51,6 +51,9 @@ FRANKA_ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 #: Heights of the end-effector and goal discs above the table [m]: the end effector's drawn on top, both far
 #: closer to the table than anything the camera could resolve.
 MARKER_LIFT = (2.0e-3, 1.0e-3)
+#: Bins of the distance histogram behind the median success metric: 1 mm up to 2 m (farther counts as 2 m).
+DISTANCE_BIN = 1.0e-3
+DISTANCE_BINS = 2000
 #: The physics solvers ReachConfig.solver selects, and their solver steps per 1/60 s physics step.
 SOLVERS = ("mujoco", "featherstone")
 DEFAULT_SUBSTEPS = {"mujoco": 1, "featherstone": 8}
@@ -146,6 +149,9 @@ class ReachConfig(TaskConfig):
     default_joint_pos: tuple[float, ...] = setting(
         (0.0, -0.569, 0.0, -2.810, 0.0, 3.037, 0.741), "default arm pose [rad] (Isaac Lab's Franka)")
     action_scale: float = setting(0.5, "joint target = default pose + action_scale * action [rad]")
+    action_limit: float = setting(6.0, "actions are clipped to +-this: targets up to 3 rad from the default pose, "
+                                       "every joint's whole range (Isaac Lab leaves Reach's actions unbounded; the "
+                                       "kernel clips the targets to the joint limits)", low=0.0, low_open=True)
     physics_dt: float = setting(1.0 / 60.0, "physics step [s] (Isaac Lab sim.dt)")
     decimation: int = setting(2, "physics steps per environment step (Isaac Lab decimation): 30 Hz control")
     solver: str = setting("mujoco", "physics solver: 'mujoco' (Newton's SolverMuJoCo, mujoco-warp; contacts off) "
@@ -174,6 +180,8 @@ class ReachConfig(TaskConfig):
     distance_weight: float = setting(-0.2, "weight of the distance d [1/m]")
     tanh_weight: float = setting(0.1, "weight of the fine-grained 1 - tanh(d / tanh_std) term")
     tanh_std: float = setting(0.1, "length scale of the tanh term [m]")
+    success_distance: float = setting(0.05, "success metric: the end effector counts as at the goal within this "
+                                            "xy distance [m]")
 
     # --- camera and scene (linear RGB in [0, 1]) ---
     camera_height: float = setting(1.5, "camera height above the table [m], above the arm's reach (1.2 m); "
@@ -324,6 +332,13 @@ class ReachEnv(WarpVecEnv):
         self._goal_t = wp.to_torch(self._goal)
         self._ee_pos_t = wp.to_torch(self._ee_pos)
         self._distance_t = wp.to_torch(self._distance)
+        # Success: sums for the mean and the share under success_distance, a 1 mm histogram for the median.
+        self._success = SuccessSums(("mean_distance", "under_5cm"), self.device)
+        self._near = torch.zeros(n, dtype=torch.float32, device=self.device)
+        self._bin_f = torch.zeros(n, dtype=torch.float32, device=self.device)
+        self._bin_i = torch.zeros(n, dtype=torch.long, device=self.device)
+        self._hist = torch.zeros(DISTANCE_BINS, dtype=torch.float64, device=self.device)
+        self._ones = torch.ones(n, dtype=torch.float64, device=self.device)
         self._state_vec_t = wp.to_torch(self._state_vec)
         coords, dofs = self.robot.coord_count, self.robot.dof_count
         self._joint_q_t = wp.to_torch(self.state.joint_q).view(n, coords)
@@ -399,6 +414,35 @@ class ReachEnv(WarpVecEnv):
     def _log_metrics(self) -> dict[str, torch.Tensor]:
         return {"Task/gt_reward": self._reward_t.mean(), "Task/xy_distance": self._distance_t.mean()}
 
+    def consistent(self, dones: torch.Tensor) -> torch.Tensor:
+        """As every task's, and not where the goal was just resampled (the reward was computed before it)."""
+        return (dones == 0) & (self.episode_length_buf % self.cfg.goal_resample_steps != 0)
+
+    success_keys = ("median_distance", "mean_distance", "under_5cm")
+
+    def _track_success(self) -> None:
+        torch.lt(self._distance_t, self.cfg.success_distance, out=self._near)
+        self._success.add(self._distance_t, self._near)
+        torch.div(self._distance_t, DISTANCE_BIN, out=self._bin_f)
+        self._bin_i.copy_(self._bin_f.clamp_(0, DISTANCE_BINS - 1))
+        self._hist.index_add_(0, self._bin_i, self._ones)
+
+    def read_success(self) -> dict[str, float]:
+        """End-effector-to-goal distance in the image plane (xy, what the top camera sees) over the (world, step)
+        pairs since the last read: ``median_distance`` (to 1 mm), ``mean_distance`` [m], ``under_5cm``: the share
+        within ``success_distance``."""
+        out = self._success.means()
+        cumulative = self._hist.cumsum(0)
+        total = float(cumulative[-1])
+        if total:
+            middle = int(torch.searchsorted(cumulative, torch.tensor(total / 2, dtype=torch.float64,
+                                                                      device=self.device)))
+            out["median_distance"] = (middle + 0.5) * DISTANCE_BIN
+        else:
+            out["median_distance"] = float("nan")
+        self._hist.zero_()
+        return {k: out[k] for k in self.success_keys}
+
     # -- rendering -------------------------------------------------------------------------------------------------
     def _down_camera(self):
         """The top camera's pose above the origin: looking straight down, the robot's +x up in the image."""
@@ -454,3 +498,9 @@ def _disc(radius: float, z: float, segments: int) -> tuple[np.ndarray, np.ndarra
     k = np.arange(segments)
     triangles = np.stack([np.zeros(segments, dtype=np.int64), 1 + k, 1 + (k + 1) % segments], axis=1)
     return vertices, triangles
+
+
+def ground_truth(cfg: ReachConfig, xy_distance: torch.Tensor) -> torch.Tensor:
+    """The paper's ground truth in torch, ``-0.2 d + 0.1 (1 - tanh(d / 0.1))`` with d the top-down distance of end
+    effector and goal (the task kernel computes the same)."""
+    return cfg.distance_weight * xy_distance + cfg.tanh_weight * (1.0 - torch.tanh(xy_distance / cfg.tanh_std))

@@ -39,8 +39,8 @@ for CAL (same cube, same framing, the goal-relevant face swapped). The palm woul
 the opposite view draws the cube alone (no hand, no ground), lit from below as the top view is lit from above.
 The top view shows the hand by default; ``show_hand=False`` draws it cube-only too, so that the two views of a
 pair differ in the visible face alone (a reward model could otherwise tell them apart by the hand).
-``CubeScene`` renders the cube alone from the top camera at given orientations: the 10,000 random rotations of
-the EPIC evaluation (paper A.5).
+``saft_warp.envs.repose_cube`` renders the cube alone from the top camera at given orientations: the 10,000
+random rotations of the EPIC evaluation (paper A.5).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ import torch
 import warp as wp
 
 import saft_warp.assets
-from saft_warp.envs.base import Mode, WarpVecEnv
+from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
 from saft_warp.envs.task import TaskConfig
 from saft_warp.kernels import repose as kernels
 from saft_warp.render import Camera, Renderer, RenderSettings
@@ -133,6 +133,8 @@ class ReposeConfig(TaskConfig):
 
     # --- ground truth and observation ---
     reward_offset: float = setting(0.1, "r = 1 / (dtheta + reward_offset) (the paper's 0.1)")
+    epic_set: str = setting("cube_rotations", "EPIC on random rotations of the cube alone (paper A.5)")
+    success_angle: float = setting(0.4, "success metric: the pink face counts as up within this of up [rad]")
     joint_vel_scale: float = setting(0.2, "observation scale of joint velocities (Isaac Lab's)")
     angular_vel_scale: float = setting(0.2, "observation scale of the cube's angular velocity (Isaac Lab's)")
 
@@ -201,12 +203,12 @@ class ReposeConfig(TaskConfig):
 # ----------------------------------------------------------------------------------------------------------------
 # Scene construction
 # ----------------------------------------------------------------------------------------------------------------
-def _short(label: str) -> str:
+def short_label(label: str) -> str:
     """Last component of a Newton label path ('allegro_hand/worldbody/palm/.../index_joint_0' -> 'index_joint_0')."""
     return label.rsplit("/", 1)[-1]
 
 
-def _load_mjcf(builder: newton.ModelBuilder, path: str | Path, **kwargs) -> None:
+def load_mjcf(builder: newton.ModelBuilder, path: str | Path, **kwargs) -> None:
     """Newton's MJCF importer on a file, with failures that name the file."""
     path = Path(path)
     if not path.is_file():
@@ -251,12 +253,12 @@ def build_world(cfg: ReposeConfig) -> tuple[newton.ModelBuilder, WorldLayout]:
     newton.solvers.SolverMuJoCo.register_custom_attributes(world)
     world.rigid_gap = float(cfg.contact_gap)
     # The hand's capsules are its collision and its visual geometry alike: show them.
-    _load_mjcf(world, cfg.hand_asset, xform=palm_transform(cfg), floating=False, enable_self_collisions=False,
+    load_mjcf(world, cfg.hand_asset, xform=palm_transform(cfg), floating=False, enable_self_collisions=False,
                force_show_colliders=True)
     hand_bodies = world.body_count
-    _load_mjcf(world, cfg.cube_asset, xform=wp.transform(wp.vec3(*rest_position(cfg)), wp.quat_identity()))
+    load_mjcf(world, cfg.cube_asset, xform=wp.transform(wp.vec3(*rest_position(cfg)), wp.quat_identity()))
 
-    names = [_short(label) for label in world.joint_label]
+    names = [short_label(label) for label in world.joint_label]
     coords, dofs = [], []
     for name in cfg.hand_joints:
         if name not in names:
@@ -266,7 +268,7 @@ def build_world(cfg: ReposeConfig) -> tuple[newton.ModelBuilder, WorldLayout]:
             raise ValueError(f"hand asset {cfg.hand_asset}: joint {name!r} is not revolute")
         coords.append(world.joint_q_start[j])
         dofs.append(world.joint_qd_start[j])
-    bodies = [_short(label) for label in world.body_label]
+    bodies = [short_label(label) for label in world.body_label]
     if cfg.cube_body not in bodies[hand_bodies:]:
         raise ValueError(f"cube asset {cfg.cube_asset} has no body {cfg.cube_body!r} (bodies: {bodies[hand_bodies:]})")
     cube_body = hand_bodies + bodies[hand_bodies:].index(cfg.cube_body)
@@ -300,7 +302,7 @@ def build_world(cfg: ReposeConfig) -> tuple[newton.ModelBuilder, WorldLayout]:
     return world, layout
 
 
-def _down_camera(target: np.ndarray, distance: float, fov: float):
+def down_camera(target: np.ndarray, distance: float, fov: float):
     """Straight down at ``target`` from ``distance`` above; the fingers (+x) point up in the image."""
 
     return Camera.look_at(target + np.array([0.0, 0.0, distance]), target, up=(1.0, 0.0, 0.0), fov=fov)
@@ -317,7 +319,7 @@ def _mirrored_light(direction) -> tuple[float, float, float]:
     return (x, y, -z)
 
 
-def _model_hiding(model: newton.Model, hidden: np.ndarray) -> newton.Model:
+def model_hiding(model: newton.Model, hidden: np.ndarray) -> newton.Model:
     """A shallow copy of ``model`` whose shapes ``hidden`` (global indices) are not VISIBLE: a renderer built on it
     leaves them out while reading the same body poses (only the shape flags are its own)."""
     flags = model.shape_flags.numpy().copy()
@@ -386,6 +388,8 @@ class ReposeCubeEnv(WarpVecEnv):
 
         self._dtheta_t = wp.to_torch(self._dtheta)
         self._in_hand_t = wp.to_torch(self._in_hand)
+        self._success = SuccessSums(self.success_keys, self.device)
+        self._near_up = torch.zeros(n, dtype=torch.float32, device=self.device)
         self._state_vec_t = wp.to_torch(self._state_vec)
         self._joint_q_t = wp.to_torch(self.state.joint_q).view(n, lay.coord_count)
         self._joint_qd_t = wp.to_torch(self.state.joint_qd).view(n, lay.dof_count)
@@ -454,6 +458,17 @@ class ReposeCubeEnv(WarpVecEnv):
         """(num_envs, 45): joint positions and velocities, cube pose and velocities (a view: copy it to keep it)."""
         return self._state_vec_t
 
+    success_keys = ("pink_up_fraction", "mean_dtheta", "cube_in_hand")
+
+    def _track_success(self) -> None:
+        torch.lt(self._dtheta_t, self.cfg.success_angle, out=self._near_up)
+        self._success.add(self._near_up, self._dtheta_t, self._in_hand_t)
+
+    def read_success(self) -> dict[str, float]:
+        """``pink_up_fraction``: share of (world, step) pairs with the pink face within ``success_angle`` of up;
+        ``mean_dtheta`` [rad]; ``cube_in_hand``: share with the cube in the hand."""
+        return self._success.means()
+
     def dtheta(self) -> torch.Tensor:
         """The ground truth's angle between the pink face's normal and up [rad], (num_envs,) (a view)."""
         return self._dtheta_t
@@ -469,7 +484,7 @@ class ReposeCubeEnv(WarpVecEnv):
     # -- rendering -------------------------------------------------------------------------------------------------
     def _cameras(self) -> dict:
         cfg = self.cfg
-        return {"top": _down_camera(self._rest, cfg.camera_distance, cfg.camera_fov),
+        return {"top": down_camera(self._rest, cfg.camera_distance, cfg.camera_fov),
                 "opposite": _up_camera(self._rest, cfg.camera_distance, cfg.camera_fov)}
 
     def renderer(self, camera: str | None = None):
@@ -483,7 +498,7 @@ class ReposeCubeEnv(WarpVecEnv):
         cfg, lay, n = self.cfg, self.layout, self.num_envs
         cube_bodies = np.arange(n) * lay.body_count + lay.cube_body
         hidden = np.flatnonzero(~np.isin(self.model.shape_body.numpy(), cube_bodies))  # hand and ground
-        view = _model_hiding(self.model, hidden)
+        view = model_hiding(self.model, hidden)
         light = cfg.light_direction if name == "top" else _mirrored_light(cfg.light_direction)
         (height, width) = self.image_size
         with wp.ScopedDevice(self.wp_device):
@@ -499,94 +514,8 @@ class ReposeCubeEnv(WarpVecEnv):
 # ----------------------------------------------------------------------------------------------------------------
 # The cube alone, for the EPIC evaluation
 # ----------------------------------------------------------------------------------------------------------------
-def random_orientations(count: int, seed: int = 0, device: str | torch.device = "cpu") -> torch.Tensor:
-    """``count`` orientations uniform over SO(3), (count, 4) float32 (x, y, z, w): normalised 4-d Gaussians."""
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-        raise ValueError(f"count must be an integer >= 1, got {count!r}")
-    gen = torch.Generator(device="cpu").manual_seed(int(seed))
-    q = torch.randn((count, 4), generator=gen, dtype=torch.float64)
-    q = q / q.norm(dim=1, keepdim=True)
-    return q.to(device=device, dtype=torch.float32)
 
 
-def pink_up_angle(quats: torch.Tensor, pink_normal=(0.0, 0.0, 1.0)) -> torch.Tensor:
-    """dtheta of cube orientations (N, 4) (x, y, z, w): the angle of the rotated pink normal from up, (N,)."""
-    q = quats / quats.norm(dim=1, keepdim=True)
-    n = torch.as_tensor(pink_normal, dtype=q.dtype, device=q.device)
-    n = n / n.norm()
-    xyz, w = q[:, :3], q[:, 3:4]
-    t = 2.0 * torch.cross(xyz, n.expand_as(xyz), dim=1)
-    rotated = n + w * t + torch.cross(xyz, t, dim=1)
-    return torch.acos(rotated[:, 2].clamp(-1.0, 1.0))
-
-
-class CubeScene:
-    """The cube alone, ``batch`` copies seen by the task's top camera (same framing, light and background), for
-    rendering chosen orientations: ReposeCube's EPIC set of random rotations (paper A.5).
-
-        scene = CubeScene(batch=500, device="cuda:0", image_size=(224, 224))
-        for chunk in random_orientations(10_000).split(500):
-            pixels = scene.render(chunk).pixels            # (len(chunk), 3, H, W)
-            gt = scene.gt_reward(chunk)                    # 1 / (dtheta + 0.1)
-    """
-
-    def __init__(self, batch: int, device: str = "cuda:0", image_size: tuple[int, int] = (224, 224),
-                 cfg: ReposeConfig | None = None, normalization: tuple | None = None):
-
-        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
-        self.cfg = cfg = cfg if cfg is not None else ReposeConfig()
-        if not isinstance(cfg, ReposeConfig):
-            raise TypeError(f"cfg must be a ReposeConfig, got {type(cfg).__name__}")
-        try:
-            self.wp_device = wp.get_device(device)
-        except (RuntimeError, ValueError) as err:
-            raise ValueError(f"unknown or unavailable device {device!r}: {err}") from None
-        self.device = wp.device_to_torch(self.wp_device)
-        self.batch = batch
-        cube = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-        _load_mjcf(cube, cfg.cube_asset)
-        bodies = [_short(label) for label in cube.body_label]
-        if bodies != [cfg.cube_body]:
-            raise ValueError(f"cube asset {cfg.cube_asset} must hold the one body {cfg.cube_body!r}, has {bodies}")
-        scene = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-        scene.replicate(cube, batch)
-        self.model = scene.finalize(device=self.wp_device)
-        self.state = self.model.state()
-        self._rest = rest_position(cfg)
-        self._body_q = wp.to_torch(self.state.body_q).view(batch, 7)
-        self._body_q[:, 0:3] = torch.as_tensor(self._rest, dtype=torch.float32, device=self.device)
-        height, width = (int(s) for s in image_size)
-        with wp.ScopedDevice(self.wp_device):
-            self.renderer = Renderer(
-                self.model, width, height, cameras=[_down_camera(self._rest, cfg.camera_distance, cfg.camera_fov)],
-                background=cfg.background, light_direction=cfg.light_direction, ambient=cfg.ambient,
-                settings=RenderSettings(graph=self.wp_device.is_cuda),
-                **({"mean": normalization[0], "std": normalization[1]} if normalization else {}),
-            )
-
-    def _check(self, quats: torch.Tensor) -> torch.Tensor:
-        if not isinstance(quats, torch.Tensor):
-            raise TypeError(f"quats must be a torch.Tensor, got {type(quats).__name__}")
-        if quats.ndim != 2 or quats.shape[1] != 4 or not 1 <= quats.shape[0] <= self.batch:
-            raise ValueError(f"quats must have shape (k, 4) with 1 <= k <= {self.batch}, got {tuple(quats.shape)}")
-        if not quats.dtype.is_floating_point:
-            raise TypeError(f"quats must be a floating-point tensor, got {quats.dtype}")
-        quats = quats.to(self.device, torch.float32)
-        norm = quats.norm(dim=1, keepdim=True)
-        if not bool(torch.isfinite(quats).all()) or bool((norm < 1e-6).any()):
-            raise ValueError("quats must be finite, non-zero quaternions")
-        return quats / norm
-
-    def render(self, quats: torch.Tensor):
-        """Render the cube at orientations (k, 4) (x, y, z, w), k <= batch; views k.. keep their last pose. Returns
-        the renderer's ``RenderResult`` (reused buffers; the first k views are these orientations)."""
-        quats = self._check(quats)
-        with wp.ScopedDevice(self.wp_device):
-            self._body_q[: quats.shape[0], 3:7] = quats
-            return self.renderer.render(self.state)
-
-    def gt_reward(self, quats: torch.Tensor) -> torch.Tensor:
-        """The task's ground truth at orientations (k, 4): 1 / (dtheta + reward_offset), (k,)."""
-        quats = self._check(quats)
-        return 1.0 / (pink_up_angle(quats, self.cfg.pink_normal) + self.cfg.reward_offset)
+def ground_truth(cfg: ReposeConfig, dtheta: torch.Tensor) -> torch.Tensor:
+    """The paper's ground truth in torch, ``1 / (dtheta + reward_offset)`` (the task kernel computes the same)."""
+    return 1.0 / (dtheta + cfg.reward_offset)

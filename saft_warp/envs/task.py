@@ -78,6 +78,8 @@ class TaskConfig:
     background: tuple[float, float, float] = setting((0.9, 0.9, 0.9), "background colour (linear RGB in [0, 1])")
     light_direction: tuple[float, float, float] = setting((0.0, 0.85, -0.5), "direction the light travels")
     ambient: float = setting(0.35, "ambient light fraction")
+    action_limit: float = setting(1.0, "the action space is [-limit, limit]^n: actions beyond it are clipped before "
+                                       "the dynamics (and the ground truth)", low=0.0, low_open=True)
 
     # --- the method (paper tables S3/S4) ---
     goal_prompt: str = setting("", "VLM goal prompt")
@@ -91,6 +93,9 @@ class TaskConfig:
     pretrain_updates: int = setting(0, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting((-1.0, 1.0), "(R_min, R_max) of the ground truth: the declared "
                                                              "range pretraining scales it with")
+    epic_set: str = setting("rollouts", "what EPIC is measured on: 'rollouts' (half random policy, half a policy "
+                                        "trained on the ground truth) or 'cube_rotations' (random rotations of "
+                                        "the cube alone, ReposeCube's in the paper)")
     paper_ppo_column: str = setting("rsl_rl", "which column of the paper's Table S3 trained the task: 'rsl_rl' or "
                                               "'sb3'")
     ppo: PpoSettings = setting(PAPER_RSL_RL, "the tuned PPO preset: what learns the task from the ground truth")
@@ -114,6 +119,8 @@ class TaskConfig:
             value = getattr(self, name)
             if len(value) != 3 or not all(math.isfinite(float(c)) for c in value):
                 raise ValueError(f"{name} must be three finite numbers, got {value!r}")
+        if self.epic_set not in ("rollouts", "cube_rotations"):
+            raise ValueError(f"epic_set must be 'rollouts' or 'cube_rotations', got {self.epic_set!r}")
         if self.paper_ppo_column not in ("rsl_rl", "sb3"):
             raise ValueError(f"paper_ppo_column must be 'rsl_rl' or 'sb3', got {self.paper_ppo_column!r}")
         if not isinstance(self.ppo, PpoSettings):

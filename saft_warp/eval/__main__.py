@@ -21,12 +21,19 @@ Misuse exits with status 2 and a one-line message.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
-from saft_warp import devices
+import warp as wp
+
+from saft_warp import devices, envs
+from saft_warp.eval import landscape, results, runs, sets
+from saft_warp.rl import checkpoints
+from saft_warp.rl.models import default_vlm
+from saft_warp.settings import OneLineParser
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -40,19 +47,16 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="cuda:0, cpu or auto")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluation set (and of runs trained here)")
     p.add_argument("--batch", type=int, default=None, help="states rendered and scored at once")
-    p.add_argument("--out-dir", default="results", help="where result files go")
+    p.add_argument("--out-dir", default="runs/eval", help="where result files go")
     p.add_argument("--cache-dir", default=None,
                    help="evaluation sets and helper runs (default: OUT_DIR/eval/cache, git-ignored)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from saft_warp import envs
-    from saft_warp.eval.results import OneLineParser
-
     parser = OneLineParser(prog="python -m saft_warp.eval", description="EPIC distance and reward landscapes.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     epic = sub.add_parser("epic", help="EPIC distance of a reward model to the ground truth (paper's protocol)")
-    epic.add_argument("--task", required=True, choices=sorted(set(envs.tasks()) | {"repose"}))
+    epic.add_argument("--task", required=True, choices=envs.tasks())
     epic.add_argument("--adapter", default=None, help="saved adapter folder, training checkpoint or run folder")
     epic.add_argument("--gt-policy", default=None, help="--method gt checkpoint (file or run folder) for the "
                                                         "policy half (default: train a short one)")
@@ -83,7 +87,9 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         minimum = 0 if name in ("random_states", "policy_states") else 1
         if value is not None and value < minimum:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {value}")
-    if not 0.0 <= args.alpha <= 1.0:
+    if not math.isfinite(args.seed) or not 0 <= args.seed <= envs.MAX_SEED:
+        parser.error(f"--seed must lie in [0, {envs.MAX_SEED}], got {args.seed}")
+    if not (math.isfinite(args.alpha) and 0.0 <= args.alpha <= 1.0):
         parser.error(f"--alpha must lie in [0, 1], got {args.alpha}")
     for name in ("adapter", "gt_policy", "before", "after", "vlm_checkpoint"):
         value = getattr(args, name, None)
@@ -101,8 +107,6 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import warp as wp
-
     wp.config.log_level = wp.LOG_WARNING
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             run_epic(args)
         else:
             run_landscape(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, checkpoints.CheckpointError) as err:
         if os.environ.get("SAFT_DEBUG"):
             raise
         parser.error(str(err).splitlines()[0] if str(err) else repr(err))
@@ -125,14 +129,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _vlm_name(args: argparse.Namespace) -> str:
-    from saft_warp import train
-
-    return train.default_vlm(train.TrainConfig(vlm=args.vlm, vlm_checkpoint=args.vlm_checkpoint))
+    return default_vlm(args.vlm, args.vlm_checkpoint)
 
 
 def run_epic(args: argparse.Namespace) -> dict:
-    from saft_warp.eval import results, runs, sets
-
     started = time.time()
     size = runs.size_named(_size(args)).for_task(args.task)
     cfg = sets.EvalSetConfig(
@@ -162,8 +162,6 @@ def run_epic(args: argparse.Namespace) -> dict:
 
 
 def run_landscape(args: argparse.Namespace) -> dict:
-    from saft_warp.eval import landscape, results, runs, sets
-
     started = time.time()
     size = runs.size_named(_size(args)).for_task("reach")
     pool = runs.RewardModelPool(args.device)
@@ -175,10 +173,10 @@ def run_landscape(args: argparse.Namespace) -> dict:
                                 vlm=args.vlm, vlm_checkpoint=args.vlm_checkpoint)
         print(f"no --after given: training a Reach saft-cal run with the main job ({cfg.iterations} iterations)",
               flush=True)
-        run = runs.run_training(cfg, keep_pretrained=True, report_every=max(1, cfg.iterations // 5), label="reach")
+        run = runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label="reach")
         after, before = run.final_checkpoint, before or run.pretrained_checkpoint
-    elif before is None and Path(after).is_dir() and (Path(after) / "checkpoint_0.pt").is_file():
-        before = Path(after) / "checkpoint_0.pt"  # a keep_pretrained run folder: its operating point
+    elif before is None and Path(after).is_dir() and checkpoints.file_of(Path(after), 0).is_file():
+        before = checkpoints.file_of(Path(after), 0)  # a run folder: its operating point, after pretraining
     titles = {"before": "before SAFT" if before is not None else "base model (no adapters)", "after": "after SAFT"}
 
     def load_before():  # models of one backbone share the pool's instance: each is loaded when it is scored

@@ -17,7 +17,8 @@ from typing import Any
 
 import torch
 
-from saft_warp.eval.epic import pearson
+from saft_warp.epic import pearson
+from saft_warp.eval.results import pyplot
 from saft_warp.eval.sets import StateScorer
 
 
@@ -85,8 +86,6 @@ def landscape(loaders: dict[str, Callable[[], Any]], scorer: StateScorer, cfg: L
 
 def figure(result: dict, titles: dict[str, str]) -> Any:
     """One row of panels: the ground truth, then each model (``titles``: result key -> panel title)."""
-    from saft_warp.eval.results import pyplot
-
     plt = pyplot()
     keys = ["gt", *titles]
     fig, axes = plt.subplots(1, len(keys), figsize=(4.6 * len(keys), 4.0), constrained_layout=True)

@@ -3,7 +3,6 @@ each written to a temporary name and renamed so that a killed run never leaves h
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -13,21 +12,25 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display needed
+import matplotlib.pyplot as plt  # noqa: E402 (after choosing the backend)
+import newton  # noqa: E402
+import torch  # noqa: E402
+import warp  # noqa: E402
+
+from saft_warp import devices  # noqa: E402
+from saft_warp.files import atomic_write_text, temporary_name  # noqa: E402
 
 
 def device_name(device: str) -> str:
     """The GPU's name for a CUDA device, else "cpu" (what the result files record)."""
-    if str(device).startswith("cuda") and torch.cuda.is_available():
-        return torch.cuda.get_device_name(torch.device(device))
-    return "cpu"
+    return devices.label(device) if str(device).startswith("cuda") else "cpu"
 
 
 def provenance(device: str, seeds: Any, started: float, prog: str, argv: list[str]) -> dict:
     """Command line, seeds, GPU, wall clock and versions: what every result file carries."""
-    import newton
-    import warp
-
     return {
         "command": " ".join([prog, shlex.join(argv)]),
         "argv": list(argv),
@@ -59,45 +62,32 @@ def clean(value: Any) -> Any:
     return value
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def write_json(path: Path, payload: dict) -> Path:
+    """``payload`` as JSON (NaN/inf as null), atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    tmp.write_text(json.dumps(clean(payload), indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(clean(payload), indent=2, allow_nan=False) + "\n")
 
 
 def write_text(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, text)
 
 
 def write_png(path: Path, figure: Any) -> Path:
     """Save a matplotlib figure as PNG (atomically) and close it."""
-    import matplotlib.pyplot as plt
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    figure.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    plt.close(figure)
-    os.replace(tmp, path)
+    tmp = temporary_name(path)
+    try:
+        figure.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        plt.close(figure)
+        tmp.unlink(missing_ok=True)
     return path
 
 
 def pyplot() -> Any:
     """matplotlib.pyplot on the Agg backend (no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
     return plt
 
 
@@ -119,10 +109,3 @@ def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
 def provenance_markdown(prov: dict) -> str:
     return (f"Command: `{prov['command']}`  \nSeeds: {', '.join(map(str, prov['seeds'])) or '-'}; "
             f"GPU: {prov['gpu']}; wall clock: {prov['wall_clock_s']:.1f} s; finished {prov['finished']}.\n")
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """Command-line misuse: one line on stderr and exit status 2 (no usage dump)."""
-
-    def error(self, message: str) -> None:
-        self.exit(2, f"{self.prog}: error: {message.splitlines()[0] if message else 'bad usage'}\n")

@@ -1,23 +1,18 @@
-"""Training runs driven in-process through the main job (``saft_warp.train.Trainer``), for the evaluation and
-the experiments: start, reuse or resume a run folder, read its progress.csv, load its reward model.
+"""Training runs driven in-process through the main job (:class:`saft_warp.rl.trainer.Trainer`), for the
+evaluation and the experiments: start, reuse or resume a run folder, read its progress.csv, load its reward model.
 
 Nothing here trains by itself: :func:`run_training` builds a ``Trainer`` from a ``TrainConfig`` and calls
 ``run()``. A run folder whose saved config equals the requested one is reused when its final checkpoint
 exists and resumed (``--resume``, exact) when it stopped early; any other folder of that name is replaced.
-
-``keep_pretrained=True`` runs a reward-model method in two legs: ``iterations=0`` first, which pretrains to the
-operating point and saves ``checkpoint_0.pt`` (the reward model *before* SAFT), then an exact resume to the
-requested length (the final checkpoint holds the reward model *after* SAFT).
+A reward-model run keeps ``checkpoint_0`` (the adapters after pretraining, *before* SAFT) beside its final
+checkpoint (*after* SAFT).
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import gc
 import json
-import math
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,12 +20,16 @@ from typing import Any
 
 import torch
 
-from saft_warp import train
+from saft_warp.files import read_csv_floats
+from saft_warp.rl import checkpoints
+from saft_warp.rl.config import TrainConfig, from_dict, resolve
+from saft_warp.rl.models import build_reward_model, default_vlm
+from saft_warp.rl.trainer import Trainer
 from saft_warp.settings import setting
 
 # Fields that may differ between a saved run and a request for the same run: the length (a longer request
 # resumes the run), how it was resumed, the progress bar, and where the folder is (it may have been moved).
-_NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name")
+_NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name", "overwrite", "threads", "keep_checkpoints")
 
 
 @dataclass
@@ -40,7 +39,7 @@ class GtPolicyConfig:
     iterations: int = setting(200, "PPO iterations of the main job")
     num_envs: int | None = setting(None, "worlds (None: the task's default)")
     rollout_steps: int | None = setting(None, "steps per rollout (None: the task's default)")
-    hidden: str = setting("256,256,256", "actor and critic MLP sizes")
+    hidden: str | None = setting(None, "actor and critic MLP sizes (None: the tuned PPO preset's)")
     seed: int = setting(0, "seed of the run")
 
 
@@ -55,16 +54,16 @@ class RunResult:
     rows: list[dict[str, float]]
     """progress.csv, one dict of floats per iteration."""
     final_checkpoint: Path
-    """checkpoint_<iterations>.pt: policy and reward model at the end."""
+    """checkpoint_<iterations>: policy and reward model at the end."""
     pretrained_checkpoint: Path | None
-    """checkpoint_0.pt: the reward model after pretraining, before any SAFT update (keep_pretrained runs)."""
+    """checkpoint_0: the reward model after pretraining, before any SAFT update (None for gt runs)."""
     wall_s: float
     """Seconds this call spent training (0 when the run was reused as it was)."""
     reused: bool
     """True when the finished run folder was reused without training."""
 
 
-class ReportingTrainer(train.Trainer):
+class ReportingTrainer(Trainer):
     """The main job's Trainer, printing one progress line every ``report_every`` iterations."""
 
     report_every: int = 0
@@ -75,53 +74,34 @@ class ReportingTrainer(train.Trainer):
         done = it + 1
         if self.report_every and (done % self.report_every == 0 or done == self.cfg.iterations):
             epic = row.get("epic")
+            success = ", ".join(f"{k} {row[k]:.3g}" for k in self.env.success_keys if k in row)
             print(f"    {self.label} iteration {done}/{self.cfg.iterations}: gt_reward {row['gt_reward']:+.4g}, "
                   f"vlm_reward {row['vlm_reward']:+.4g}" + (f", epic {epic:.4f}" if epic is not None else "")
-                  + f", {row['env_steps_per_s']:.0f} env-steps/s", flush=True)
+                  + (f", {success}" if success else "") + f", {row['env_steps_per_s']:.0f} env-steps/s", flush=True)
         return row
 
 
-def filled_config(cfg: train.TrainConfig) -> train.TrainConfig:
-    """``cfg`` with the task's defaults filled in, as the Trainer saves it (config.json)."""
-    from saft_warp import envs
-
-    return train.task_defaults(cfg, envs.task_config(cfg.task))
-
-
-def _same_run(saved: dict, wanted: train.TrainConfig) -> bool:
+def _same_run(saved: dict, wanted: TrainConfig) -> bool:
     mine = dataclasses.asdict(wanted)
     return all(saved.get(k) == v for k, v in mine.items() if k not in _NOT_IDENTITY) and set(saved) == set(mine)
 
 
-def _checkpoints(run_dir: Path) -> dict[int, Path]:
-    found = {}
-    for p in run_dir.glob("checkpoint_*.pt"):
-        try:
-            found[int(p.stem.split("_")[1])] = p
-        except (IndexError, ValueError):
-            continue
-    return found
-
-
-def run_training(cfg: train.TrainConfig, keep_pretrained: bool = False, report_every: int = 0,
-                 label: str = "") -> RunResult:
+def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> RunResult:
     """Train (or reuse, or resume) the run ``cfg.log_dir / cfg.run_name`` through the main job's Trainer.
 
-    ``keep_pretrained``: for methods with a reward model, also keep ``checkpoint_0.pt`` (after pretraining,
-    before SAFT); see the module doc. ``report_every``: print a progress line every K iterations (0: never)."""
+    ``report_every``: print a progress line every K iterations (0: never)."""
     if not cfg.run_name:
         raise ValueError("run_training needs cfg.run_name (one folder per run)")
-    wanted = filled_config(dataclasses.replace(cfg, resume=None))
+    wanted = resolve(dataclasses.replace(cfg, resume=None))
     run_dir = Path(cfg.log_dir) / cfg.run_name
-    keep_pretrained = keep_pretrained and cfg.method != "gt"
     saved = None
     if (run_dir / "config.json").is_file():
         try:
             saved = json.loads((run_dir / "config.json").read_text())
         except json.JSONDecodeError:
             saved = None
-    ckpts = _checkpoints(run_dir) if run_dir.is_dir() else {}
-    matches = saved is not None and _same_run(saved, wanted) and (not keep_pretrained or 0 in ckpts)
+    ckpts = dict(checkpoints.listed(run_dir))
+    matches = saved is not None and _same_run(saved, wanted)
     t0 = time.perf_counter()
     reused = False
     if matches and cfg.iterations in ckpts:
@@ -133,34 +113,28 @@ def run_training(cfg: train.TrainConfig, keep_pretrained: bool = False, report_e
     else:
         if run_dir.exists():
             print(f"  replacing {run_dir} (it holds a run with other settings, or no checkpoint)", flush=True)
-            shutil.rmtree(run_dir)
-        if keep_pretrained and cfg.iterations > 0:
-            _train(dataclasses.replace(cfg, iterations=0, resume=None), report_every, label)
-            _train(_resume_config(cfg, run_dir), report_every, label)
-        else:
-            _train(dataclasses.replace(cfg, resume=None), report_every, label)
-    ckpts = _checkpoints(run_dir)
+        _train(dataclasses.replace(cfg, resume=None, overwrite=True), report_every, label)
+    ckpts = dict(checkpoints.listed(run_dir))
     if cfg.iterations not in ckpts:
-        raise RuntimeError(f"run {run_dir} ended without checkpoint_{cfg.iterations}.pt")
+        raise RuntimeError(f"run {run_dir} ended without checkpoint_{cfg.iterations}")
     return RunResult(
         run_dir=run_dir,
         config=json.loads((run_dir / "config.json").read_text()) | {"iterations": cfg.iterations},
         rows=read_progress(run_dir),
         final_checkpoint=ckpts[cfg.iterations],
-        pretrained_checkpoint=ckpts.get(0) if keep_pretrained else None,
+        pretrained_checkpoint=ckpts.get(0),
         wall_s=0.0 if reused else time.perf_counter() - t0,
         reused=reused,
     )
 
 
-def _resume_config(cfg: train.TrainConfig, run_dir: Path) -> train.TrainConfig:
-    # The Trainer takes everything else from the checkpoint; the task is passed too because it reads the task's
-    # defaults before it opens the checkpoint.
-    return train.TrainConfig(task=cfg.task, resume=str(run_dir), iterations=cfg.iterations, device=cfg.device,
-                             quiet=cfg.quiet)
+def _resume_config(cfg: TrainConfig, run_dir: Path) -> TrainConfig:
+    # The Trainer takes everything else from the checkpoint.
+    return TrainConfig(task=cfg.task, method=cfg.method, resume=str(run_dir), iterations=cfg.iterations,
+                       device=cfg.device, quiet=cfg.quiet)
 
 
-def _train(cfg: train.TrainConfig, report_every: int, label: str) -> None:
+def _train(cfg: TrainConfig, report_every: int, label: str) -> None:
     trainer = ReportingTrainer(cfg)
     trainer.report_every = report_every
     trainer.label = label
@@ -169,29 +143,15 @@ def _train(cfg: train.TrainConfig, report_every: int, label: str) -> None:
     finally:
         del trainer
         if str(cfg.device).startswith("cuda"):
-            # The Trainer holds reference cycles (rsl-rl's update is wrapped in a closure over it): free its GPU
-            # buffers, reward model and graphs now, before the next run allocates its own. (A full collection
-            # takes about a second: worth it only where memory is scarce.)
+            # Free this run's GPU buffers, reward model and graphs now, before the next run allocates its own.
+            # (A full collection takes about a second: worth it only where memory is scarce.)
             gc.collect()
             torch.cuda.empty_cache()
 
 
 def read_progress(run_dir: Path) -> list[dict[str, float]]:
     """progress.csv as floats (empty cells and 'nan' become NaN); [] when the run has no iteration."""
-    path = Path(run_dir) / "progress.csv"
-    if not path.is_file():
-        return []
-    out = []
-    with path.open() as f:
-        for row in csv.DictReader(f):
-            parsed = {}
-            for k, v in row.items():
-                try:
-                    parsed[k] = float(v) if v not in ("", None) else math.nan
-                except ValueError:
-                    parsed[k] = math.nan
-            out.append(parsed)
-    return out
+    return read_csv_floats(Path(run_dir) / "progress.csv")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -219,15 +179,13 @@ class RewardModelPool:
     def from_checkpoint(self, path: str | Path, task: str | None = None) -> Any:
         """The reward model of a training checkpoint (file or run folder), adapters loaded; with ``task``, the
         checkpoint must be of that task."""
-        state = load_checkpoint(path, self.device)
-        cfg = state["config"]
-        if task is not None and cfg["task"] != task:
-            raise ValueError(f"{path} is a {cfg['task']} run, not {task}")
-        if state.get("reward_model") is None:
-            raise ValueError(f"checkpoint {path} (method {cfg['method']}) has no reward model")
-        vlm = train.default_vlm(train.TrainConfig(**cfg))
-        model = self.get(cfg["task"], vlm, cfg["vlm_checkpoint"], cfg["alpha"], cfg["seed"])
-        model.load_state_dict({**state["reward_model"], "optimizer": None})
+        ckpt = load_checkpoint(path, self.device, expect={"task": task} if task is not None else None)
+        cfg = from_dict(ckpt.header["config"])
+        if ckpt.state.get("reward_model") is None:
+            raise ValueError(f"checkpoint {ckpt.path} (method {cfg.method}) has no reward model")
+        vlm = default_vlm(cfg.vlm, cfg.vlm_checkpoint)
+        model = self.get(cfg.task, vlm, cfg.vlm_checkpoint, cfg.alpha, cfg.seed)
+        model.load_state_dict(ckpt.state["reward_model"])
         return model
 
     def from_path(self, path: str | Path, task: str, vlm: str, vlm_checkpoint: str | None = None,
@@ -244,18 +202,6 @@ class RewardModelPool:
         return self.from_checkpoint(path, task)
 
 
-def build_reward_model(task: str, vlm: str, vlm_checkpoint: str | None, alpha: float, seed: int, device: str) -> Any:
-    """A reward model for ``task`` exactly as ``Trainer`` builds it (same backbone name handling, prompts, LoRA)."""
-    from saft_warp import envs
-    from saft_warp import vlm as vlm_module
-
-    task_cfg = envs.task_config(task)
-    arch, tag = train.split_vlm_name(vlm)
-    return vlm_module.load_reward_model(arch, pretrained=tag, device=device, goal=task_cfg.goal_prompt,
-                                        baseline=task_cfg.baseline_prompt, alpha=alpha, checkpoint=vlm_checkpoint,
-                                        lora=True, seed=seed)
-
-
 def _zero_adapters(model: Any) -> None:
     # peft initialises B = 0, so zeroing B gives the base model exactly (A stays as initialised).
     with torch.no_grad():
@@ -265,24 +211,9 @@ def _zero_adapters(model: Any) -> None:
     model.mark_adapters_changed()
 
 
-def checkpoint_file(path: str | Path) -> Path:
-    """A checkpoint file, or the newest ``checkpoint_*.pt`` of a run folder (FileNotFoundError naming it)."""
-    try:
-        return train.find_checkpoint(str(path))
-    except FileNotFoundError as err:
-        raise FileNotFoundError(str(err).replace("--resume ", "")) from None
-
-
-def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
-    """A training checkpoint (file, or the newest of a run folder) as a dict; clear errors otherwise."""
-    ckpt = checkpoint_file(path)
-    try:
-        state = torch.load(ckpt, map_location=device, weights_only=False)
-    except Exception as err:  # not a torch file, truncated...
-        raise ValueError(f"{ckpt} is not a saft-warp training checkpoint: {type(err).__name__}: {err}") from None
-    if not isinstance(state, dict) or "config" not in state or "ppo" not in state:
-        raise ValueError(f"{ckpt} is not a saft-warp training checkpoint (no config / ppo entries)")
-    return state
+def load_checkpoint(path: str | Path, device: str = "cpu", expect: dict | None = None) -> checkpoints.Checkpoint:
+    """A training checkpoint (a file, or the newest loadable one of a run folder), checked against ``expect``."""
+    return checkpoints.newest_loadable(path, device, expect)[0]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -297,7 +228,7 @@ class RunSize:
     rollout_steps: int | None = setting(None, "steps per rollout")
     pretrain_updates: int | None = setting(None, "adapter pretraining updates (the operating point)")
     pretrain_batch: int = setting(32, "frames per pretraining update")
-    hidden: str = setting("256,256,256", "actor and critic MLP sizes")
+    hidden: str | None = setting(None, "actor and critic MLP sizes (None: the PPO preset's)")
     cal_samples: int = setting(64, "CAL anchors per rollout")
     rlr_windows: int = setting(2, "RLR windows per rollout")
     rlr_window: int | None = setting(None, "RLR window length")
@@ -355,7 +286,7 @@ def size_named(name: str) -> RunSize:
 
 def train_config(task: str, method: str, size: RunSize, seed: int, device: str, log_dir: str | Path, run_name: str,
                  vlm: str = "auto", vlm_checkpoint: str | None = None, quiet: bool = True,
-                 **fields: Any) -> train.TrainConfig:
+                 **fields: Any) -> TrainConfig:
     """The main job's TrainConfig of one run at ``size`` (already ``for_task``); ``fields`` override any field."""
     base = dict(
         task=task, method=method, seed=seed, device=device, vlm=vlm, vlm_checkpoint=vlm_checkpoint,
@@ -367,4 +298,4 @@ def train_config(task: str, method: str, size: RunSize, seed: int, device: str, 
     )
     base.update(fields)
     base["save_interval"] = max(int(base["iterations"]), 1)  # one checkpoint at the end (and 0 when kept)
-    return train.TrainConfig(**base)
+    return TrainConfig(**base)

@@ -17,18 +17,17 @@ ground truth is the env's reward of that step (MountainCar's includes its action
 keyed by the task and its config, the sizes, the seed and the gt policy (a hash of its checkpoint file), not
 by image size (frames are not stored), and written atomically (temporary name, then rename).
 
-ReposeCube's set (10,000 random cube rotations rendered directly) needs the repose env's cube-only scene.
+ReposeCube's set is the paper's (A.5): 10,000 random cube rotations rendered with the cube alone (its config's
+``epic_set``; :mod:`saft_warp.envs.repose_cube`). Cached sets are safetensors files: loading one runs no
+code, and a file that is corrupt or of another kind is collected again.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
-import io
 import json
 import math
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,14 +35,20 @@ from typing import Any
 
 import torch
 
-from saft_warp import train
-from saft_warp.eval.epic import epic_distance
-from saft_warp.eval.runs import GtPolicyConfig, checkpoint_file, load_checkpoint, run_training
+from saft_warp import envs
+from saft_warp.envs.repose_cube import CubeScene, ground_truth_of_orientations, random_orientations
+from saft_warp.epic import epic_distance
+from saft_warp.eval.runs import GtPolicyConfig, load_checkpoint, run_training
+from saft_warp.files import StateFileError, load_state, save_state
+from saft_warp.rl import checkpoints
+from saft_warp.rl.config import TrainConfig, from_dict, ppo_settings
+from saft_warp.rl.ppo import make_runner, runner_config
 from saft_warp.settings import setting
 
 SOURCE_RANDOM = 0
 SOURCE_POLICY = 1
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+CACHE_FORMAT = "saft-warp-eval-set/2"
 
 
 @dataclass
@@ -96,15 +101,6 @@ class EvalSet:
 # ----------------------------------------------------------------------------------------------------------------
 # Collection
 # ----------------------------------------------------------------------------------------------------------------
-def consistent_mask(env: Any, dones: torch.Tensor) -> torch.Tensor:
-    """(num_envs,) bool: worlds whose last ground-truth reward describes the state they show now."""
-    ok = dones == 0  # a reset world shows its new episode's first state, its reward was the old episode's last
-    resample = getattr(env.cfg, "goal_resample_steps", None)
-    if resample:  # Reach: the reward was computed before the new goal was drawn
-        ok &= env.episode_length_buf % int(resample) != 0
-    return ok
-
-
 @torch.no_grad()
 def collect(env: Any, policy: Callable[[Any], torch.Tensor], count: int, horizon: int, seed: int) -> tuple:
     """Roll ``env`` out under ``policy`` for ``horizon`` steps from a reset with ``seed`` and draw ``count`` states
@@ -119,7 +115,7 @@ def collect(env: Any, policy: Callable[[Any], torch.Tensor], count: int, horizon
         obs, gt, dones, _ = env.step(policy(obs))
         states[t].copy_(env.state_vector())
         rewards[t].copy_(gt)
-        valid[t].copy_(consistent_mask(env, dones))
+        valid[t].copy_(env.consistent(dones))
     index = valid.flatten().nonzero().squeeze(1)
     if index.numel() < count:
         raise ValueError(f"{index.numel()} usable states in {horizon} steps of {n} worlds, {count} wanted: raise "
@@ -144,29 +140,22 @@ def random_policy(env: Any, seed: int) -> Callable[[Any], torch.Tensor]:
 
 def load_gt_policy(path: str | Path, env: Any, task: str) -> Callable[[Any], torch.Tensor]:
     """The deterministic actor of a ``--method gt`` checkpoint, on ``env``'s device (rsl-rl builds and loads it)."""
-    from rsl_rl.runners import OnPolicyRunner
-
     device = str(env.device)
-    state = load_checkpoint(path, device)
-    cfg = train.TrainConfig(**state["config"])
-    if cfg.task != task:
-        raise ValueError(f"gt policy {path} was trained on {cfg.task}, not {task}")
-    if cfg.method != "gt":
-        raise ValueError(f"gt policy {path} was trained with --method {cfg.method}, not gt (the ground truth)")
-    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the networks whole
-        runner = OnPolicyRunner(env, train.ppo_config(cfg), log_dir=None, device=device)
-    runner.alg.load(state["ppo"], load_cfg={"actor": True}, strict=True)
+    ckpt = load_checkpoint(path, device, expect={"task": task, "method": "gt"})
+    cfg = from_dict(ckpt.header["config"])
+    runner = make_runner(env, runner_config(ppo_settings(cfg), cfg.rollout_steps, cfg.save_interval), device)
+    runner.alg.load(ckpt.state["ppo"], load_cfg={"actor": True}, strict=True)
     return runner.get_inference_policy(device)
 
 
 def train_gt_policy(task: str, cfg: GtPolicyConfig, device: str, cache_dir: str | Path, quiet: bool = True) -> Path:
     """Train (or reuse) a short ``--method gt`` run with the main job's Trainer; returns its final checkpoint."""
     name = f"{task}_gt_it{cfg.iterations}_n{cfg.num_envs or 'task'}_r{cfg.rollout_steps or 'task'}_" \
-           f"h{cfg.hidden.replace(',', '-')}_s{cfg.seed}"
-    tcfg = train.TrainConfig(task=task, method="gt", iterations=cfg.iterations, num_envs=cfg.num_envs,
-                             rollout_steps=cfg.rollout_steps, hidden=cfg.hidden, seed=cfg.seed, device=device,
-                             log_dir=str(Path(cache_dir) / "gt_policies"), run_name=name, epic_interval=0,
-                             save_interval=max(cfg.iterations, 1), quiet=quiet)
+           f"h{(cfg.hidden or 'tuned').replace(',', '-')}_s{cfg.seed}"
+    tcfg = TrainConfig(task=task, method="gt", iterations=cfg.iterations, num_envs=cfg.num_envs,
+                       rollout_steps=cfg.rollout_steps, hidden=cfg.hidden, seed=cfg.seed, device=device,
+                       log_dir=str(Path(cache_dir) / "gt_policies"), run_name=name, epic_interval=0,
+                       save_interval=max(cfg.iterations, 1), quiet=quiet)
     print(f"  no --gt-policy given: a {task} policy trained on the ground truth by the main job ({cfg.iterations} "
           f"iterations) provides the policy half", flush=True)
     return run_training(tcfg, report_every=max(1, cfg.iterations // 4), label="gt policy").final_checkpoint
@@ -182,14 +171,12 @@ def _file_hash(path: Path) -> str:
 
 def cache_path(cfg: EvalSetConfig, policy_key: str) -> Path:
     """The cache file of a set: readable parts plus a hash of everything that determines the states."""
-    from saft_warp import envs
-
     key = {"version": CACHE_VERSION, "task": cfg.task, "random": cfg.random_states, "policy": cfg.policy_states,
            "num_envs": cfg.num_envs, "horizon": cfg.horizon, "seed": cfg.seed, "gt_policy": policy_key,
            "task_config": repr(dataclasses.asdict(envs.task_config(cfg.task)))}  # a changed task is a new set
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     return Path(cfg.cache_dir) / "eval_sets" / \
-        f"{cfg.task}_r{cfg.random_states}_p{cfg.policy_states}_s{cfg.seed}_{digest}.pt"
+        f"{cfg.task}_r{cfg.random_states}_p{cfg.policy_states}_s{cfg.seed}_{digest}.safetensors"
 
 
 def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
@@ -198,23 +185,24 @@ def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
 
     ``gt_policy``: a ``--method gt`` checkpoint (file or run folder) for the policy half; without one (and with
     ``policy_states > 0``) a gt policy is trained first as ``gt_training`` says (cached too)."""
-    from saft_warp import envs
-
-    if cfg.task == "repose":
-        return _repose_rotations(cfg)
-    envs.task_config(cfg.task)  # unknown task: a clear ValueError before any work
+    task_cfg = envs.task_config(cfg.task)  # unknown task: a clear ValueError before any work
+    if task_cfg.epic_set == "cube_rotations":
+        return _cube_rotations(cfg, cfg.rotations)
     policy_path = None
     if cfg.policy_states > 0:
         if gt_policy is None:
             policy_path = train_gt_policy(cfg.task, gt_training or GtPolicyConfig(), cfg.device, cfg.cache_dir)
         else:
-            policy_path = checkpoint_file(gt_policy)
+            policy_path = checkpoints.newest_loadable(gt_policy, "cpu", {"task": cfg.task, "method": "gt"})[0].path
     policy_key = _file_hash(policy_path) if policy_path is not None else "none"
     path = cache_path(cfg, policy_key)
     if path.is_file():
-        data = torch.load(path, map_location="cpu", weights_only=False)
-        print(f"  evaluation set: {path} (cached, {data['states'].shape[0]} states)", flush=True)
-        return EvalSet(cfg.task, data["states"], data["gt"], data["source"], data["meta"], path)
+        try:
+            data, meta = load_state(path, CACHE_FORMAT)
+            print(f"  evaluation set: {path} (cached, {data['states'].shape[0]} states)", flush=True)
+            return EvalSet(cfg.task, data["states"], data["gt"], data["source"], meta, path)
+        except StateFileError as err:
+            print(f"  evaluation set: {err}; collecting it again", flush=True)
 
     env = envs.make(cfg.task, cfg.num_envs, device=cfg.device, seed=cfg.seed, image_size=(8, 8))
     horizon = cfg.horizon or min(env.max_episode_length, 1000)
@@ -231,38 +219,22 @@ def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
     meta = {"config": dataclasses.asdict(cfg), "horizon": horizon, "version": CACHE_VERSION,
             "gt_policy": str(policy_path) if policy_path else None, "gt_policy_hash": policy_key}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    torch.save({"states": states, "gt": gt, "source": source, "meta": meta}, tmp)
-    os.replace(tmp, path)
+    save_state(path, {"states": states, "gt": gt, "source": source}, CACHE_FORMAT, meta)
     print(f"  evaluation set: {path} ({len(states)} states collected)", flush=True)
     return EvalSet(cfg.task, states, gt, source, meta, path)
 
 
-def _repose_rotations(cfg: EvalSetConfig) -> EvalSet:
-    from saft_warp import envs
-
-    if "repose" not in envs.tasks():
-        raise ValueError("task 'repose' is not available: its EPIC set (10,000 random cube rotations) needs the "
-                         "repose env's cube-only scene (saft_warp/envs/repose.py)")
-    from saft_warp.envs.repose import random_orientations
-
-    # The paper's ReposeCube set: random cube rotations rendered directly (no rollout, no gt policy); the
-    # "states" are the orientations (x, y, z, w), which RotationScorer renders. Random and policy counts add up.
-    count = cfg.rotations
+def _cube_rotations(cfg: EvalSetConfig, count: int) -> EvalSet:
+    """The paper's ReposeCube set: random cube rotations rendered directly (no rollout, no gt policy); the "states"
+    are the orientations (x, y, z, w), which RotationScorer renders. Drawn from the seed in milliseconds: nothing
+    to cache."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 2:
         raise ValueError(f"rotations must be an integer >= 2, got {count!r}")
     quats = random_orientations(count, seed=cfg.seed)
-    gt = _cube_gt(quats)  # drawn from the seed in milliseconds: nothing to cache
+    gt = ground_truth_of_orientations(envs.task_config(cfg.task), quats)
     source = torch.full((count,), SOURCE_RANDOM, dtype=torch.int8)
-    return EvalSet("repose", quats.float(), gt.float().cpu(), source, {"kind": "random cube rotations",
+    return EvalSet(cfg.task, quats.float(), gt.float().cpu(), source, {"kind": "random cube rotations",
                                                                        "count": count, "seed": cfg.seed}, None)
-
-
-def _cube_gt(quats: torch.Tensor) -> torch.Tensor:
-    from saft_warp.envs.repose import ReposeConfig, pink_up_angle
-
-    cfg = ReposeConfig()
-    return 1.0 / (pink_up_angle(quats, cfg.pink_normal) + cfg.reward_offset)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -274,8 +246,6 @@ class StateScorer:
 
     def __init__(self, task: str, image_size: tuple[int, int], mean: Any, std: Any, device: str,
                  batch: int = 256) -> None:
-        from saft_warp import envs
-
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
         self.task = task
@@ -335,12 +305,10 @@ class StateScorer:
 
 class RotationScorer:
     """ReposeCube's scorer: renders cube orientations (N, 4) with the cube-only scene of the task's top camera
-    (``saft_warp.envs.repose.CubeScene``) in batches and scores them, as ``StateScorer`` does for states."""
+    (``saft_warp.envs.repose_cube.CubeScene``) in batches and scores them, as ``StateScorer`` does for states."""
 
     def __init__(self, task: str, image_size: tuple[int, int], mean: Any, std: Any, device: str,
                  batch: int = 256) -> None:
-        from saft_warp.envs.repose import CubeScene
-
         self.task = task
         self.batch = batch
         self.key = (task, tuple(image_size), tuple(mean), tuple(std), str(device))
@@ -384,7 +352,7 @@ class ScorerPool:
     def get(self, task: str, model: Any) -> StateScorer:
         key = (task, tuple(model.image_size), tuple(model.mean), tuple(model.std), str(model.device))
         if key not in self._scorers:
-            scorer_class = RotationScorer if task == "repose" else StateScorer
+            scorer_class = RotationScorer if envs.task_config(task).epic_set == "cube_rotations" else StateScorer
             self._scorers[key] = scorer_class.for_model(task, model, self.batch)
         return self._scorers[key]
 

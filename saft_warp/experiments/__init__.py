@@ -1,84 +1,21 @@
 """The paper's experiments, each one command that drives the main job and writes its results:
 
     python -m saft_warp.experiments NAME [--quick | --tiny] [--device cpu] [--out-dir results] [...]
+    saft-experiments NAME ...
 
 NAME is one of policy, epic, labels, strength, beta, window, cal-vs-rlr, averaging, backbones. Each writes
 ``OUT_DIR/NAME/NAME.json`` (every number, the command line, seeds, GPU, wall clock), ``NAME.png`` and
 ``NAME.md`` (a markdown table), and keeps its training runs under ``OUT_DIR/NAME/runs/`` (a finished run
 with the same settings is reused, an interrupted one resumed). Sizes: full (the paper's settings; hours),
 ``--quick`` (one GPU, minutes), ``--tiny`` (the tiny-random model, seconds per run on the CPU).
+
+OUT_DIR is a scratch folder (``runs/experiments``) unless ``--out-dir results`` (or ``--commit-results``) asks for
+the committed results; a ``--tiny`` run never writes there. Modules: :mod:`~saft_warp.experiments.common` (flags,
+the run plan, EPIC, result files), :mod:`~saft_warp.experiments.catalog` (one function per experiment); the
+command line is ``__main__.py``.
 """
 
-from __future__ import annotations
-
-import os
-import sys
-
-from saft_warp import devices
 from saft_warp.experiments.catalog import EXPERIMENTS
-from saft_warp.experiments.common import Context, add_common_flags
+from saft_warp.experiments.common import Context
 
-__all__ = ["EXPERIMENTS", "Context", "build_parser", "main"]
-
-
-def build_parser():
-    from saft_warp.eval.results import OneLineParser
-
-    parser = OneLineParser(prog="python -m saft_warp.experiments",
-                           description="The paper's experiments, driving the main job in-process.")
-    sub = parser.add_subparsers(dest="experiment", required=True, parser_class=OneLineParser, metavar="NAME")
-    for name, (_, description, extra) in EXPERIMENTS.items():
-        p = sub.add_parser(name, help=description, description=description)
-        add_common_flags(p)
-        if extra is not None:
-            extra(p)
-    return parser
-
-
-def _check(parser, args) -> None:
-    from pathlib import Path
-
-    for name in ("iterations", "num_envs", "rollout_steps", "eval_states", "pbrl_iterations"):
-        value = getattr(args, name, None)
-        if value is not None and value < (2 if name == "eval_states" else 1):
-            parser.error(f"--{name.replace('_', '-')} must be >= {2 if name == 'eval_states' else 1}, got {value}")
-    if args.pretrain_updates is not None and args.pretrain_updates < 0:
-        parser.error(f"--pretrain-updates must be >= 0, got {args.pretrain_updates}")
-    if any(s < 0 for s in args.seeds or []):
-        parser.error("--seeds must be non-negative")
-    if any(b < 0 for b in getattr(args, "budgets", None) or []):
-        parser.error("--budgets must be non-negative")
-    if any(not 0.0 <= b <= 1.0 for b in getattr(args, "betas", None) or []):
-        parser.error("--betas must lie in [0, 1]")
-    out = Path(args.out_dir)
-    if out.exists() and not out.is_dir():
-        parser.error(f"--out-dir {args.out_dir} is a file, not a folder")
-    try:
-        devices.check(args.device)
-    except ValueError as err:
-        parser.error(str(err))
-    if args.vlm_checkpoint is not None and not Path(args.vlm_checkpoint).exists():
-        parser.error(f"--vlm-checkpoint {args.vlm_checkpoint}: no such file or folder")
-
-
-def main(argv: list[str] | None = None) -> int:
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
-    args.prog = parser.prog
-    _check(parser, args)
-    function = EXPERIMENTS[args.experiment][0]
-    try:
-        ctx = Context(args.experiment, args)
-        print(f"experiment {args.experiment}: size {ctx.size_name}, device {ctx.device}, reward model {ctx.vlm}, "
-              f"results in {ctx.out_dir}", flush=True)
-        function(ctx)
-    except (ValueError, FileNotFoundError) as err:
-        if os.environ.get("SAFT_DEBUG"):
-            raise
-        parser.error(str(err).splitlines()[0] if str(err) else repr(err))
-    return 0
-
+__all__ = ["EXPERIMENTS", "Context"]

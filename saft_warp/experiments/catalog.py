@@ -12,9 +12,16 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import open_clip
+
+from saft_warp import envs
 from saft_warp.eval import results
+from saft_warp.saft.methods import METHODS
+from saft_warp.vlm import ALIASES, BACKBONES, DEFAULT_PRETRAINED
+from saft_warp.vlm.openclip import cached_weights_file
 from saft_warp.experiments.common import (
     Context,
     RunSpec,
@@ -35,10 +42,8 @@ from saft_warp.experiments.common import (
 PAPER_EPIC = {"cartpole": (0.4306, 0.2782), "mountaincar": (0.3106, 0.2330), "reach": (0.3443, 0.3129),
               "repose": (0.2963, 0.2605)}
 PAPER_COMPARISONS_SAVED = {"cartpole": 5608, "mountaincar": 670, "reach": 13516, "repose": 8755}
-ALL_TASKS = ["cartpole", "mountaincar", "reach", "repose"]
-METHOD_LABELS = {"gt": "ground truth", "base": "base VLM", "gbr": "goal-baseline reg.", "saft-cal": "SAFT (CAL)",
-                 "saft-rlr": "SAFT (RLR)", "saft-cal-rlr": "SAFT (CAL+RLR)", "pbrl": "PbRL", "averaging":
-                 "reward averaging"}
+ALL_TASKS = list(envs.tasks())
+METHOD_LABELS = {m.name: m.label for m in METHODS.values()}
 
 
 def _grid(n: int, plt: Any, width: float = 5.0, height: float = 3.6) -> tuple[Any, list]:
@@ -46,12 +51,11 @@ def _grid(n: int, plt: Any, width: float = 5.0, height: float = 3.6) -> tuple[An
     return fig, list(axes[0])
 
 
-def _method_runs(ctx: Context, tasks: list[str], methods_of: Callable[[str], list[str]], seeds: list[int],
-                 keep: bool = True) -> dict[tuple[str, str], list]:
-    """Train every (task, method, seed); SAFT runs keep their pretrained checkpoint.
+def _method_runs(ctx: Context, tasks: list[str], methods_of: Callable[[str], list[str]],
+                 seeds: list[int]) -> dict[tuple[str, str], list]:
+    """Train every (task, method, seed); reward-model runs keep their pretrained checkpoint_0.
     Returns {(task, method): [(spec, result), ...]}."""
-    plan = [RunSpec(t, m, s, keep_pretrained=keep and m.startswith("saft")) for t in tasks for m in methods_of(t)
-            for s in seeds]
+    plan = [RunSpec(t, m, s) for t in tasks for m in methods_of(t) for s in seeds]
     done = ctx.train_all(plan)
     grouped: dict[tuple[str, str], list] = {}
     for spec, result in zip(plan, done):
@@ -110,7 +114,7 @@ def epic(ctx: Context) -> None:
     tasks = ctx.tasks(["cartpole"], ["cartpole", "mountaincar"], ALL_TASKS)
     seeds = ctx.seeds(5)
     ctx.prepare_eval_sets(tasks)
-    plan = [RunSpec(t, saft_method(t), s, keep_pretrained=True) for t in tasks for s in seeds]
+    plan = [RunSpec(t, saft_method(t), s) for t in tasks for s in seeds]
     done = ctx.train_all(plan)
     records, rows, bars = [], [], []
     for task in tasks:
@@ -228,7 +232,7 @@ def strength(ctx: Context) -> None:
         for b in budgets[t]:
             for s in seeds:
                 fields = {"pretrain_updates": b}
-                plan.append(RunSpec(t, saft_method(t), s, tag=f"pre{b}", fields=fields, keep_pretrained=True))
+                plan.append(RunSpec(t, saft_method(t), s, tag=f"pre{b}", fields=fields))
                 plan.append(RunSpec(t, "base", s, tag=f"pre{b}", fields=fields))
     done = dict(zip((p.name for p in plan), ctx.train_all(plan)))
     records, rows = [], []
@@ -280,8 +284,6 @@ def strength(ctx: Context) -> None:
 def _budgets(ctx: Context, task: str) -> list[int]:
     if ctx.args.budgets:
         return list(ctx.args.budgets)
-    from saft_warp import envs
-
     base = ctx.size(task).pretrain_updates or envs.task_config(task).pretrain_updates
     fractions = {"tiny": (0.0, 1.0), "quick": (0.0, 0.5, 1.0), "full": (0.0, 0.25, 0.5, 1.0, 2.0)}[ctx.size_name]
     return sorted({int(round(f * base)) for f in fractions})
@@ -291,7 +293,7 @@ def _sweep(ctx: Context, tasks: list[str], method: str, values_of: Callable[[str
            label: str, seeds: list[int], title: str) -> None:
     """One SAFT setting swept per task: final performance and EPIC after SAFT for each value."""
     plt = results.pyplot()
-    plan = [RunSpec(t, method, s, tag=f"{field_name}{v}", fields={field_name: v}, keep_pretrained=True)
+    plan = [RunSpec(t, method, s, tag=f"{field_name}{v}", fields={field_name: v})
             for t in tasks for v in values_of(t) for s in seeds]
     plan += [RunSpec(t, "base", s) for t in tasks for s in seeds]  # reference: no fine-tuning
     ctx.prepare_eval_sets(tasks)
@@ -355,8 +357,6 @@ PAPER_WINDOWS = {"cartpole": [32, 16, 8, 4, 2], "mountaincar": [500, 250, 50, 10
 
 
 def _windows(ctx: Context, task: str) -> list[int]:
-    from saft_warp import envs
-
     size = ctx.size(task)
     rollout = size.rollout_steps or envs.task_config(task).rollout_steps
     if ctx.args.windows:
@@ -379,8 +379,6 @@ def cal_vs_rlr(ctx: Context) -> None:
 
 def averaging(ctx: Context) -> None:
     """Fine-tuning (SAFT-CAL) against averaging the reward over the positive augmentations (Figure S1)."""
-    from saft_warp import envs
-
     tasks = [t for t in ctx.tasks(["cartpole"], ["cartpole"], ["cartpole", "reach", "repose"])
              if envs.task_config(t).positives]
     if not tasks:
@@ -418,7 +416,7 @@ def backbones(ctx: Context) -> None:
     records, rows, groups_by_backbone = [], [], {}
     for name, checkpoint in available.items():
         tag = name.replace("/", "-").replace(":", "-")
-        plan = [RunSpec(t, m, s, tag=tag, vlm=name, vlm_checkpoint=checkpoint, keep_pretrained=m.startswith("saft"))
+        plan = [RunSpec(t, m, s, tag=tag, vlm=name, vlm_checkpoint=checkpoint)
                 for t in tasks for m in methods for s in seeds]
         try:
             done = ctx.train_all(plan)
@@ -456,17 +454,10 @@ def backbones(ctx: Context) -> None:
 
 def backbone_unavailable(name: str, checkpoint: str | None) -> str | None:
     """Why a backbone cannot be loaded from disk here (None: it can, as far as a look at the files tells)."""
-    from pathlib import Path
-
-    from saft_warp.vlm import ALIASES, DEFAULT_PRETRAINED, TINY_RANDOM
-    from saft_warp.vlm.backbones import cached_weights_file
-
-    if name == TINY_RANDOM:
+    if name in BACKBONES:
         return None
     if checkpoint is not None:
         return None if Path(checkpoint).exists() else f"checkpoint {checkpoint} does not exist"
-    import open_clip
-
     arch, _, tag = name.partition(":")
     if arch.lower() in ALIASES:
         arch, alias_tag = ALIASES[arch.lower()]

@@ -12,10 +12,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from saft_warp import devices
+from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
+from saft_warp.rl.config import resolve
+from saft_warp.saft.methods import method, saft_method_of
 
 SIZE_NAMES = ("tiny", "quick", "full")
+#: The folder of the committed results; experiments write there only when asked (--out-dir results).
+COMMITTED_RESULTS = "results"
 
 
 def int_list(text: str) -> list[int]:
@@ -51,7 +55,10 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tiny", action="store_true", help="tiny-random model, a handful of worlds, a few iterations: "
                                                       "seconds per run on the CPU (smoke test; overrides --quick)")
     p.add_argument("--device", default="auto", help="cuda:0, cpu or auto")
-    p.add_argument("--out-dir", default="results", help="results go to OUT_DIR/NAME/")
+    p.add_argument("--out-dir", default=None, help="results go to OUT_DIR/NAME/ (default: runs/experiments, a "
+                                                  f"scratch folder; '{COMMITTED_RESULTS}' for the committed results)")
+    p.add_argument("--commit-results", action="store_true", help=f"write into {COMMITTED_RESULTS}/ (--out-dir "
+                                                                 f"{COMMITTED_RESULTS})")
     p.add_argument("--cache-dir", default=None,
                    help="evaluation sets and gt policies (default: OUT_DIR/eval/cache, git-ignored)")
     p.add_argument("--tasks", type=str_list, default=None, help="comma-separated tasks (default: the experiment's)")
@@ -80,8 +87,6 @@ class RunSpec:
     """Distinguishes runs of one (task, method, seed) (e.g. 'beta0.25'); part of the folder name."""
     fields: dict = field(default_factory=dict)
     """TrainConfig fields beyond the size's (e.g. {"beta": 0.25})."""
-    keep_pretrained: bool = False
-    """Keep checkpoint_0 (the reward model before SAFT) for EPIC before/after."""
     vlm: str | None = None
     """Backbone for this run (default: the experiment's --vlm)."""
     vlm_checkpoint: str | None = None
@@ -136,8 +141,6 @@ class Context:
 
     def tasks(self, tiny: list[str], quick: list[str], full: list[str]) -> list[str]:
         """--tasks, else the size's default list (tasks not registered yet are left out of the default)."""
-        from saft_warp import envs
-
         if self.args.tasks is not None:
             unknown = [t for t in self.args.tasks if t not in envs.tasks()]
             if unknown:
@@ -164,12 +167,11 @@ class Context:
                                 vlm=spec.vlm or self.vlm,
                                 vlm_checkpoint=spec.vlm_checkpoint or self.args.vlm_checkpoint, **spec.fields)
         self._planned = max(self._planned, self._done + 1)
-        pretrain = runs.filled_config(cfg).pretrain_updates if spec.method != "gt" else 0
+        pretrain = resolve(cfg).pretrain_updates if method(spec.method).pretrains else 0
         print(f"[{self.name} {self._done + 1}/{self._planned}] {spec.name}: "
               + (f"{pretrain} pretraining updates, then " if pretrain else "") + f"{cfg.iterations} iterations",
               flush=True)
-        result = runs.run_training(cfg, keep_pretrained=spec.keep_pretrained,
-                                   report_every=max(1, cfg.iterations // 5), label=spec.name)
+        result = runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label=spec.name)
         self._done += 1
         self._train_s += result.wall_s
         elapsed = time.time() - self.started
@@ -325,6 +327,4 @@ def plot_curves(ax: Any, groups: dict[str, list[runs.RunResult]], key: str = "gt
 
 def saft_method(task: str) -> str:
     """The task's SAFT variant in the paper: CAL where it has positives, else RLR (MountainCar)."""
-    from saft_warp import envs
-
-    return "saft-cal" if envs.task_config(task).positives else "saft-rlr"
+    return saft_method_of(envs.task_config(task))

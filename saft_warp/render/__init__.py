@@ -11,6 +11,6 @@ Modules: :mod:`~saft_warp.render.types` (cameras, props, settings, the result), 
 """
 
 from saft_warp.render.renderer import Renderer, image_grid
-from saft_warp.render.types import CLIP_MEAN, CLIP_STD, Camera, Prop, RenderResult, RenderSettings
+from saft_warp.render.types import CLIP_MEAN, CLIP_STD, DEFAULT_BACKGROUND, Camera, Prop, RenderResult, RenderSettings
 
-__all__ = ["CLIP_MEAN", "CLIP_STD", "Camera", "Prop", "RenderResult", "RenderSettings", "Renderer", "image_grid"]
+__all__ = ["CLIP_MEAN", "CLIP_STD", "DEFAULT_BACKGROUND", "Camera", "Prop", "RenderResult", "RenderSettings", "Renderer", "image_grid"]

@@ -69,7 +69,7 @@ def cached_weights_file(
     Looks in the Hugging Face cache (``cache_dir`` or the default hub cache) for the tag's repository, the
     safetensors file first, and in open_clip's URL cache (``cache_dir`` or ``~/.cache/clip``). Never downloads.
     """
-        cfg = open_clip.get_pretrained_cfg(architecture, tag)
+    cfg = open_clip.get_pretrained_cfg(architecture, tag)
     looked: list[str] = []
     if not cfg:
         return None, looked
@@ -102,7 +102,7 @@ def cached_weights_file(
 
 def download_weights(architecture: str, tag: str, cache_dir: str | os.PathLike | None = None) -> str:
     """Fetch an open_clip (architecture, tag) into the cache (needs the network); returns the local file."""
-        cfg = open_clip.get_pretrained_cfg(architecture, tag)
+    cfg = open_clip.get_pretrained_cfg(architecture, tag)
     if not cfg:
         tags = open_clip.list_pretrained_tags_by_model(architecture)
         raise ValueError(f"{tag!r} is not a pretrained tag of {architecture!r}; tags: {tags}")
@@ -206,7 +206,7 @@ def seeded(seed: int):
 
 
 def load_file_into(model: nn.Module, path: str, label: str) -> None:
-        try:
+    try:
         open_clip.load_checkpoint(model, path, strict=True)
     except Exception as e:  # corrupt file, wrong format, or weights of another architecture
         raise ValueError(f"checkpoint {path} could not be loaded as {label} weights: {type(e).__name__}: {e}") from e
@@ -226,7 +226,7 @@ def create(architecture: str, weights: str | None, tag_cfg: dict | None) -> nn.M
 
 
 def load_local_dir(path: str, cache_dir) -> Backbone:
-        directory = Path(path)
+    directory = Path(path)
     config = directory / "open_clip_config.json"
     if not config.is_file():
         raise FileNotFoundError(
@@ -251,7 +251,7 @@ def load_local_dir(path: str, cache_dir) -> Backbone:
 
 
 def load_hub(name: str, cache_dir, download: bool) -> Backbone:
-        repo_id = name[len("hf-hub:"):]
+    repo_id = name[len("hf-hub:"):]
     if download:
         model = open_clip.create_model(name, cache_dir=None if cache_dir is None else str(cache_dir))
         tokenizer = open_clip.get_tokenizer(name, cache_dir=None if cache_dir is None else str(cache_dir))

@@ -123,7 +123,6 @@ class RewardModel:
             self._graphs = GraphCache(self._graph_fn, max_graphs=self.fast.max_graphs)
         self._seen_versions: tuple[int, ...] | None = None
         self._stale = True
-        self._optimizer: torch.optim.Optimizer | None = None
 
         embed_dim = int(self._encode_text(["a"]).shape[-1])
         self._goal = torch.zeros(embed_dim, device=self.device)
@@ -298,16 +297,16 @@ class RewardModel:
         """The LoRA adapter parameters (float32); everything else is frozen."""
         return list(self._adapter_params)
 
-    def optimizer(self) -> torch.optim.Optimizer:
-        """The adapters' Adam optimiser (lr from ``LoraSettings.lr``, 1e-6 by default), created once."""
+    def new_optimizer(self, lr: float | None = None) -> torch.optim.Optimizer:
+        """A fresh Adam on the adapters (``lr``, default ``LoraSettings.lr``: 1e-6): each training phase takes its
+        own, so that no momentum carries from one to the next."""
         if self._peft is None:
             raise RuntimeError("this reward model has no LoRA adapters (lora=False): nothing to optimise")
-        if self._optimizer is None:
-            # One fused kernel for all adapter tensors (CPU and CUDA); it leaves version counters alone, so the
-            # step hook tells the reward path to re-merge.
-            self._optimizer = torch.optim.Adam(self._adapter_params, lr=self.lora_settings.lr, fused=True)
-            self._optimizer.register_step_post_hook(lambda *_: self.mark_adapters_changed())
-        return self._optimizer
+        # One fused kernel for all adapter tensors (CPU and CUDA); it leaves version counters alone, so the step
+        # hook tells the reward path to re-merge.
+        optimizer = torch.optim.Adam(self._adapter_params, lr=self.lora_settings.lr if lr is None else lr, fused=True)
+        optimizer.register_step_post_hook(lambda *_: self.mark_adapters_changed())
+        return optimizer
 
     # -- adapters on disk and in checkpoints -----------------------------------------------------------------
 
@@ -328,20 +327,19 @@ class RewardModel:
         self.mark_adapters_changed()
 
     def state_dict(self) -> dict:
-        """Adapters and optimiser state for checkpoints (frozen weights are not included)."""
+        """The adapters for checkpoints (frozen weights are not included; optimisers belong to their updaters)."""
         if self._peft is None:
-            return {"backbone": self.name, "lora": None, "adapter": {}, "optimizer": None}
+            return {"backbone": self.name, "lora": None, "adapter": {}}
         return {
             "backbone": self.name,
             "lora": settings_dict(self.lora_settings),
             "adapter": {k: v.detach().clone() for k, v in adapter_state(self._peft).items()},
-            "optimizer": None if self._optimizer is None else self._optimizer.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what ``state_dict`` returned (checks the backbone and the adapter keys)."""
         if not isinstance(state, dict) or "adapter" not in state:
-            raise ValueError("not a reward-model state dict (expected keys backbone, lora, adapter, optimizer)")
+            raise ValueError("not a reward-model state dict (expected keys backbone, lora, adapter)")
         if state.get("backbone") != self.name:
             raise ValueError(f"state is for backbone {state.get('backbone')!r}, this model is {self.name!r}")
         if self._peft is None:
@@ -353,8 +351,6 @@ class RewardModel:
             raise ValueError("state's adapter keys do not match this model's adapters")
         peft.set_peft_model_state_dict(self._peft, state["adapter"])
         self.mark_adapters_changed()
-        if state.get("optimizer") is not None:
-            self.optimizer().load_state_dict(state["optimizer"])
 
 
 def load_reward_model(

@@ -1,21 +1,21 @@
 """SAFT's online fine-tuning step: one adapter update per rollout, for each method of the paper.
 
-``SaftUpdater(reward_model, method, cfg).update(sample)`` scores the sample's images through the reward model's
-LoRA path (``reward_train``), builds the method's loss, back-propagates and takes one Adam step on the adapters
-(the optimiser is ``reward_model.optimizer()``). The training loop collects the samples; nothing here loops over
-environments or steps.
+``SaftUpdater(reward_model, losses, cfg).update(sample)`` scores the sample's images through the reward model's
+LoRA path (``reward_train``), builds the loss, back-propagates and takes one Adam step on the adapters. Each
+updater owns its optimiser (``reward_model.new_optimizer``), so that pretraining's momentum never carries into the
+SAFT phase. The training loop collects the samples; nothing here loops over environments or steps.
 
-| method | sample | loss |
+| losses (a method's ``losses``) | sample | loss |
 | --- | --- | --- |
-| ``saft-cal`` | ``CalSample``: anchors (B, 3, H, W), optional given negatives (B, n, 3, H, W) | ``cal_loss`` |
-| ``saft-rlr`` | ``RlrSample``: windows (K, W, 3, H, W) and their states (K, W, D) | ``rlr_loss`` |
-| ``saft-cal-rlr`` | ``CalRlrSample``: both of the above | weighted sum |
-| ``pbrl`` | ``PreferenceSample``: pairs (o_t, o_t+1) and their ground-truth rewards | ``bradley_terry_loss`` |
-| ``pretrain`` | ``PretrainSample``: pixels and ground-truth rewards | ``pretrain_loss`` |
+| ``("cal",)`` | ``CalSample``: anchors (B, 3, H, W), optional given negatives (B, n, 3, H, W) | ``cal_loss`` |
+| ``("rlr",)`` | ``RlrSample``: windows (K, W, 3, H, W) and their states (K, W, D) | ``rlr_loss`` |
+| ``("cal", "rlr")`` | ``CalRlrSample``: both of the above | weighted sum |
+| ``("bt",)`` | ``PreferenceSample``: pairs (o_t, o_t+1) and their ground-truth rewards | ``bradley_terry_loss`` |
+| ``("pretrain",)`` | ``PretrainSample``: pixels and ground-truth rewards | ``pretrain_loss`` |
 
 The structure-aware samples (``CalSample``, ``RlrSample``) have no ground-truth field, so SAFT's updates cannot
 see the true reward; only the baselines' samples carry it. PbRL labels its pairs with a synthetic oracle
-(``losses.PreferenceOracle``) that counts the queries it answers.
+(``saft.losses.PreferenceOracle``) that counts the queries it answers.
 
 CAL positives (and negatives, unless the sample brings them, e.g. ReposeCube's opposite camera or Reach's past
 observation) come from ``augment.apply`` with the plans in ``SaftConfig``, written straight into the scoring
@@ -28,15 +28,17 @@ same random state (same dropout masks) and back-propagated with that gradient.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
 
-from saft_warp import augment, losses
+from saft_warp import augment, distributed
+from saft_warp.render import DEFAULT_BACKGROUND
+from saft_warp.saft.losses import PreferenceOracle, bradley_terry_loss, cal_loss, pretrain_loss, rlr_loss
 
 __all__ = [
-    "METHODS",
     "SaftConfig",
     "CalSample",
     "RlrSample",
@@ -46,13 +48,12 @@ __all__ = [
     "SaftUpdater",
 ]
 
-METHODS = ("saft-cal", "saft-rlr", "saft-cal-rlr", "pbrl", "pretrain")
-"""Update methods ``SaftUpdater`` knows."""
-
-
 @dataclass
 class SaftConfig:
     """Settings of the per-rollout adapter update (defaults: CartPole's CAL, paper table S4)."""
+
+    lr: float = 1e-6
+    """Adam learning rate of the adapters (the paper's 1e-6 for ViT-B-16)."""
 
     positives: tuple[str, ...] = ("hflip",)
     """CAL positive augmentations (``augment.Plan`` strings, e.g. ``("rot:10", "rot:-10")``)."""
@@ -68,10 +69,8 @@ class SaftConfig:
     """Weight of the RLR term in ``saft-cal-rlr``."""
     micro_batch: int = 256
     """Most images scored with gradients at once (memory bound); larger samples accumulate gradients."""
-    fill: tuple[float, float, float] = augment.DEFAULT_BACKGROUND
+    fill: tuple[float, float, float] = DEFAULT_BACKGROUND
     """Background colour (RGB in [0, 1]) that rotations fill the corners with."""
-    reward_range: tuple[float, float] | None = None
-    """(R_min, R_max) of the ground truth, for ``pretrain`` (the task's ``reward_range``)."""
     bt_temperature: float = 1.0
     """Bradley-Terry temperature of ``pbrl``."""
     distributed: bool = False
@@ -86,8 +85,8 @@ class SaftConfig:
             raise ValueError(f"micro_batch must be a positive integer, got {self.micro_batch!r}")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"beta must lie in [0, 1], got {self.beta}")
-        if self.reward_range is not None and not self.reward_range[1] > self.reward_range[0]:
-            raise ValueError(f"reward_range must be (R_min, R_max) with R_max > R_min, got {self.reward_range}")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive finite number, got {self.lr!r}")
 
 
 @dataclass
@@ -131,15 +130,6 @@ class PreferenceSample:
     gt_second: torch.Tensor
     """(B,) ground-truth reward of ``second``."""
 
-    @classmethod
-    def consecutive(cls, frames: torch.Tensor, gt: torch.Tensor) -> PreferenceSample:
-        """Pairs of consecutive steps of a rollout: frames (T, V, 3, H, W), gt (T, V) -> (T-1) * V pairs."""
-        if frames.dim() != 5 or gt.shape != frames.shape[:2] or frames.shape[0] < 2:
-            raise ValueError(
-                f"need frames (T, V, 3, H, W) with T >= 2 and gt (T, V); got {tuple(frames.shape)}, {tuple(gt.shape)}"
-            )
-        return cls(frames[:-1].flatten(0, 1), frames[1:].flatten(0, 1), gt[:-1].flatten(), gt[1:].flatten())
-
 
 @dataclass
 class PretrainSample:
@@ -149,14 +139,16 @@ class PretrainSample:
     """(B, 3, H, W) normalised pixels."""
     gt: torch.Tensor
     """(B,) ground-truth rewards."""
+    reward_range: tuple[float, float]
+    """(R_min, R_max) the ground truth is scaled to [-1, 1] with (empirical or declared)."""
 
 
 _SAMPLE_TYPES = {
-    "saft-cal": CalSample,
-    "saft-rlr": RlrSample,
-    "saft-cal-rlr": CalRlrSample,
-    "pbrl": PreferenceSample,
-    "pretrain": PretrainSample,
+    ("cal",): CalSample,
+    ("rlr",): RlrSample,
+    ("cal", "rlr"): CalRlrSample,
+    ("bt",): PreferenceSample,
+    ("pretrain",): PretrainSample,
 }
 
 
@@ -184,46 +176,44 @@ class _Accumulated:
 
 
 class SaftUpdater:
-    """One adapter update per call of ``update``, for ``method`` in ``METHODS``."""
+    """One adapter update per call of ``update``, minimising ``losses`` (a method's, or ``("pretrain",)``)."""
 
-    def __init__(self, reward_model, method: str, cfg: SaftConfig | None = None):
-        if method not in METHODS:
-            raise ValueError(f"unknown SAFT method {method!r}; expected one of {METHODS}")
+    def __init__(self, reward_model, losses: tuple[str, ...], cfg: SaftConfig | None = None):
+        losses = tuple(losses)
+        if losses not in _SAMPLE_TYPES:
+            raise ValueError(f"unknown adapter losses {losses!r}; expected one of {list(_SAMPLE_TYPES)}")
         self.reward_model = reward_model
-        self.method = method
+        self.losses = losses
         self.cfg = cfg or SaftConfig()
-        self.optimizer = reward_model.optimizer()
-        if method in ("saft-cal", "saft-cal-rlr"):
+        self.optimizer = reward_model.new_optimizer(self.cfg.lr)
+        """This updater's own Adam on the adapters (fresh: no momentum from another phase)."""
+        if "cal" in losses:
             if not self.cfg.positives:
-                raise ValueError(f"{method} needs CAL positives (SaftConfig.positives)")
+                raise ValueError("CAL needs positive augmentations (SaftConfig.positives)")
             self._pos_plan = augment.Plan(list(self.cfg.positives))
             self._neg_plan = augment.Plan(list(self.cfg.negatives)) if self.cfg.negatives else None
-        if method == "pretrain" and self.cfg.reward_range is None:
-            raise ValueError("pretrain needs SaftConfig.reward_range = (R_min, R_max)")
-        self.oracle = losses.PreferenceOracle()
-        """The synthetic annotator of ``pbrl``; ``oracle.queries_used`` counts the comparisons asked."""
+        self.oracle = PreferenceOracle()
+        """The synthetic annotator of PbRL; ``oracle.queries_used`` counts the comparisons asked."""
         self.updates = 0
         """Number of updates taken."""
         self._buffers: dict[tuple, torch.Tensor] = {}
 
     @property
     def queries(self) -> int:
-        """Preference queries answered by the oracle so far (``pbrl`` only; 0 otherwise)."""
+        """Preference queries answered by the oracle so far (PbRL only; 0 otherwise)."""
         return self.oracle.queries_used
 
     # -- public -----------------------------------------------------------------------------------------------
 
     def update(self, sample) -> dict:
-        """Gradient of the method's loss on ``sample``, then one Adam step. Returns scalars for logging.
+        """Gradient of the loss on ``sample``, then one Adam step. Returns scalars for logging.
 
         Values are detached 0-d tensors on the reward model's device (no host sync here) except the integer
-        counters ``images``, ``updates`` and, for ``pbrl``, ``queries`` / ``queries_this_update``.
+        counters ``images``, ``updates`` and, for PbRL, ``queries`` / ``queries_this_update``.
         """
         self.optimizer.zero_grad(set_to_none=True)
         stats = self.backward(sample)
         if self.cfg.distributed:
-            from saft_warp import distributed
-
             # Same averaged gradient and same Adam state on every rank: the adapters stay bit-identical.
             distributed.average_gradients(self.reward_model.trainable_parameters())
         self.optimizer.step()
@@ -232,27 +222,38 @@ class SaftUpdater:
         return stats
 
     def backward(self, sample) -> dict:
-        """Accumulate the adapters' gradients of the method's loss on ``sample`` (no optimiser step)."""
-        expected = _SAMPLE_TYPES[self.method]
+        """Accumulate the adapters' gradients of the loss on ``sample`` (no optimiser step)."""
+        expected = _SAMPLE_TYPES[self.losses]
         if not isinstance(sample, expected):
-            raise TypeError(f"method {self.method!r} takes a {expected.__name__}, got {type(sample).__name__}")
+            raise TypeError(f"losses {self.losses} take a {expected.__name__}, got {type(sample).__name__}")
         acc = _Accumulated()
-        if self.method == "saft-cal":
+        if self.losses == ("cal",):
             self._cal(sample, acc, 1.0)
-        elif self.method == "saft-rlr":
+        elif self.losses == ("rlr",):
             self._rlr(sample, acc, 1.0)
-        elif self.method == "saft-cal-rlr":
+        elif self.losses == ("cal", "rlr"):
             self._cal(sample.cal, acc, self.cfg.cal_weight)
             self._rlr(sample.rlr, acc, self.cfg.rlr_weight)
-        elif self.method == "pbrl":
+        elif self.losses == ("bt",):
             self._pbrl(sample, acc)
         else:
             self._pretrain(sample, acc)
         stats = {"loss": acc.loss, "images": acc.images}
         stats.update(acc.extra)
-        if self.method == "pbrl":
+        if self.losses == ("bt",):
             stats["queries"] = self.queries
         return stats
+
+    # -- checkpoints ------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Update count, oracle queries and the optimiser's state (tensors, numbers and lists only)."""
+        return {"updates": self.updates, "queries": self.oracle.queries_used, "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.updates = int(state["updates"])
+        self.oracle.queries_used = int(state["queries"])
+        self.optimizer.load_state_dict(state["optimizer"])
 
     # -- methods ----------------------------------------------------------------------------------------------
 
@@ -295,7 +296,7 @@ class SaftUpdater:
             with torch.no_grad():  # diagnostics: the two spreads the loss trades off
                 acc.add("cal_spread_pos", torch.cat([r_anchor[:, None], r_pos], 1).std(dim=1).sum() / count)
                 acc.add("cal_spread_neg", torch.cat([r_anchor[:, None], r_neg], 1).std(dim=1).sum() / count)
-            return losses.cal_loss(r_anchor, r_pos, r_neg, beta=self.cfg.beta)
+            return cal_loss(r_anchor, r_pos, r_neg, beta=self.cfg.beta)
 
         self._accumulate("cal_loss", count, 1 + p + n, images, loss, weight, acc)
 
@@ -317,7 +318,7 @@ class SaftUpdater:
             return pixels[lo:hi].flatten(0, 1)
 
         def loss(lo: int, hi: int, r: torch.Tensor) -> torch.Tensor:
-            return losses.rlr_loss(r.view(hi - lo, width), states[lo:hi].to(r.device), eps=self.cfg.rlr_eps)
+            return rlr_loss(r.view(hi - lo, width), states[lo:hi].to(r.device), eps=self.cfg.rlr_eps)
 
         self._accumulate("rlr_loss", windows, width, images, loss, weight, acc)
 
@@ -346,7 +347,7 @@ class SaftUpdater:
         def loss(lo: int, hi: int, r: torch.Tensor) -> torch.Tensor:
             b = hi - lo
             preferred = labels[lo:hi].to(r.device)
-            return losses.bradley_terry_loss(r[:b], r[b:], preferred, temperature=self.cfg.bt_temperature)
+            return bradley_terry_loss(r[:b], r[b:], preferred, temperature=self.cfg.bt_temperature)
 
         self._accumulate("bt_loss", count, 2, images, loss, 1.0, acc)
 
@@ -355,13 +356,13 @@ class SaftUpdater:
         _check_images(pixels, "PretrainSample.pixels", 1, self.reward_model.image_size)
         if not isinstance(gt, torch.Tensor) or gt.shape != (pixels.shape[0],):
             raise ValueError(f"PretrainSample.gt must be ({pixels.shape[0]},), got {getattr(gt, 'shape', type(gt))}")
-        r_min, r_max = self.cfg.reward_range
+        r_min, r_max = sample.reward_range
 
         def images(lo: int, hi: int) -> torch.Tensor:
             return pixels[lo:hi]
 
         def loss(lo: int, hi: int, r: torch.Tensor) -> torch.Tensor:
-            return losses.pretrain_loss(r, gt[lo:hi].to(r.device, torch.float32), r_min, r_max)
+            return pretrain_loss(r, gt[lo:hi].to(r.device, torch.float32), r_min, r_max)
 
         self._accumulate("pretrain_loss", pixels.shape[0], 1, images, loss, 1.0, acc)
 

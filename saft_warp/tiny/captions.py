@@ -29,6 +29,8 @@ from typing import Any
 
 import torch
 
+from saft_warp import envs
+
 __all__ = [
     "CaptionVocabulary",
     "TaskCaptions",
@@ -283,8 +285,6 @@ def captioned_tasks() -> tuple[str, ...]:
 
 def caption_task(task: str) -> TaskCaptions:
     """The task's caption groups, with its exact goal and baseline prompts (from its config)."""
-    from saft_warp import envs
-
     if task not in _BUILDERS:
         raise ValueError(f"no caption templates for task {task!r}; tasks with captions: {sorted(_BUILDERS)}")
     cfg = envs.task_config(task)

@@ -10,7 +10,6 @@ generator on the device, so the sample costs no allocation, no host sync and is 
 - RLR keeps ``rlr_windows`` worlds' windows of W consecutive frames with their state vectors.
 - PbRL keeps ``pbrl_pairs`` consecutive pairs (o_t, o_t+1) of the same world with their ground-truth rewards
   (the synthetic oracle's labels come from them; only this method stores ground truth).
-- Pretraining keeps frames with their ground-truth rewards (the operating-point protocol, before PPO).
 """
 
 from __future__ import annotations
@@ -42,8 +41,6 @@ class SamplerConfig:
     """RLR window length W (consecutive steps of one world)."""
     pbrl_pairs: int = 0
     """Consecutive-frame pairs kept per rollout for the preference baseline (0: none)."""
-    gt_samples: int = 0
-    """Frames kept with their ground truth (pretraining only; 0: none)."""
 
 
 class RolloutSampler:
@@ -81,11 +78,9 @@ class RolloutSampler:
         # CAL: k worlds per step for the first `cal_samples` slots, spread over the rollout.
         self.cal_per_step = math.ceil(cfg.cal_samples / T) if cfg.cal_samples else 0
         self.cal_anchors = frames(self.cal_per_step * T)
-        self.cal_worlds = torch.zeros(self.cal_per_step * T, dtype=torch.long, device=self.device)
         lag = max(1, min(cfg.past_lag, T - 1)) if cfg.past_negative else 0
         self.past_lag = lag
         self.cal_past = frames(self.cal_per_step * T) if cfg.past_negative else None
-        self.cal_has_past = torch.zeros(self.cal_per_step * T, dtype=torch.bool, device=self.device)
         self.cal_view = frames(self.cal_per_step * T) if cfg.view_negative else None
         # A ring of the last `lag + 1` full frames is too big at scale; keep only the frames of the worlds that
         # will be sampled `lag` steps later: the worlds are drawn one rollout ahead (below), so we know them.
@@ -104,10 +99,6 @@ class RolloutSampler:
         self.pbrl_second = frames(P)
         self.pbrl_gt = torch.zeros((P, 2), dtype=torch.float32, device=self.device)
         self._pbrl_worlds = torch.zeros(self.pbrl_per_step, dtype=torch.long, device=self.device)
-        # Pretraining: g frames per step with their ground truth.
-        self.gt_per_step = math.ceil(cfg.gt_samples / T) if cfg.gt_samples else 0
-        self.gt_frames = frames(self.gt_per_step * T)
-        self.gt_values = torch.zeros(self.gt_per_step * T, dtype=torch.float32, device=self.device)
         self.t = 0
         self._plan_rollout()
 
@@ -119,7 +110,6 @@ class RolloutSampler:
         T = self.cfg.rollout_steps
         if self.cal_per_step:
             self._future_worlds.copy_(self._draw((T, self.cal_per_step)))
-            self.cal_has_past.zero_()
         if self.cfg.rlr_windows:
             # Distinct worlds: K draws without replacement (randperm on the device).
             perm = torch.randperm(self.num_envs, generator=self.generator, device=self.device)
@@ -146,7 +136,6 @@ class RolloutSampler:
         pixels: torch.Tensor,
         states: torch.Tensor | None = None,
         gt: torch.Tensor | None = None,
-        dones: torch.Tensor | None = None,
         view: torch.Tensor | None = None,
     ) -> None:
         """Keep this step's share of the sample. ``pixels`` (N, 3, H, W) is the frame the reward was computed on;
@@ -160,7 +149,6 @@ class RolloutSampler:
             worlds = self._future_worlds[t]
             slots = slice(t * k, (t + 1) * k)
             self.cal_anchors[slots] = pixels.index_select(0, worlds)
-            self.cal_worlds[slots] = worlds
             if self.cal_view is not None:
                 if view is None:
                     raise ValueError("sampler: the view negative needs each step's frames from the other camera")
@@ -174,7 +162,6 @@ class RolloutSampler:
                 if t >= lag:
                     ring = ((t - lag) % (lag + 1)) * k
                     self.cal_past[slots] = self._past_ring[ring : ring + k]
-                    self.cal_has_past[slots] = True
         if self.cfg.rlr_windows:
             i = t - self._rlr_start
             if 0 <= i < self.cfg.rlr_window:
@@ -195,20 +182,7 @@ class RolloutSampler:
                 slots = slice(t * p, (t + 1) * p)
                 self.pbrl_first[slots] = pixels.index_select(0, self._pbrl_worlds)
                 self.pbrl_gt[slots, 0] = gt.index_select(0, self._pbrl_worlds)
-        if self.gt_per_step:
-            if gt is None:
-                raise ValueError("sampler: pretraining needs the ground truth of each step")
-            g = self.gt_per_step
-            worlds = self._draw((g,))
-            slots = slice(t * g, (t + 1) * g)
-            self.gt_frames[slots] = pixels.index_select(0, worlds)
-            self.gt_values[slots] = gt.index_select(0, worlds)
         self.t += 1
-
-    @property
-    def complete(self) -> bool:
-        """Whether a whole rollout has been observed."""
-        return self.t == self.cfg.rollout_steps
 
     def next_rollout(self) -> None:
         """Start a new rollout (draws the next rollout's worlds)."""

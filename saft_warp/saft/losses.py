@@ -206,21 +206,23 @@ class PreferenceOracle:
 
 
 def scale_ground_truth(r_gt: torch.Tensor, r_min: float, r_max: float) -> torch.Tensor:
-    """Min-max scaling of the ground truth to [-1, 1]: ``2 (r_gt - r_min) / (r_max - r_min) - 1``."""
+    """Min-max scaling of the ground truth to [-1, 1]: ``2 (r_gt - r_min) / (r_max - r_min) - 1``, clipped to
+    [-1, 1] (a declared range may not cover every value; the empirical one does)."""
     r_min = _finite(r_min, "r_min")
     r_max = _finite(r_max, "r_max")
     if not r_max > r_min:
         raise ValueError(f"r_max must be greater than r_min, got r_min={r_min}, r_max={r_max}")
     if not isinstance(r_gt, torch.Tensor):
         raise TypeError(f"r_gt must be a torch tensor, got {type(r_gt).__name__}")
-    return 2.0 * (r_gt - r_min) / (r_max - r_min) - 1.0
+    return (2.0 * (r_gt - r_min) / (r_max - r_min) - 1.0).clamp(-1.0, 1.0)
 
 
 def pretrain_loss(r_vlm: torch.Tensor, r_gt: torch.Tensor, r_min: float, r_max: float) -> torch.Tensor:
     """MSE between the VLM reward and the min-max-scaled ground truth (pretraining to an operating point).
 
     ``r_vlm`` and ``r_gt`` must have the same shape (no broadcasting, which would hide a batch mix-up);
-    ``(r_min, r_max)`` is the task's ``reward_range``.
+    ``(r_min, r_max)`` is the range of the ground truth seen so far (the paper's empirical minimum and maximum) or
+    the task's declared ``reward_range``.
     """
     _check_float(r_vlm, "r_vlm", None, "")
     _check_float(r_gt, "r_gt", None, "")

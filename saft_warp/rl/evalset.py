@@ -1,0 +1,75 @@
+"""A run's own EPIC evaluation set: frames of a seeded random-policy rollout with their ground truth, collected
+once and kept beside the checkpoints (``eval_set.safetensors``), so that a resumed run scores the same set.
+
+It is held out from everything the run trains on: the run's EPIC curve and the pretraining stop criterion
+(``--pretrain-until-epic``) read it. (The reported EPIC of the experiments uses ``saft_warp.eval.sets``: half
+random, half from a policy trained on the ground truth.)
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from saft_warp.epic import epic_distance
+from saft_warp.files import StateFileError, load_state, save_state
+
+FORMAT = "saft-warp-run-eval-set/1"
+
+
+class RunEvalSet:
+    """``states`` frames of ``env``'s task under random actions, scored by a reward model on demand."""
+
+    def __init__(self, env: Any, states: int, seed: int, batch: int) -> None:
+        self.env, self.states, self.seed, self.batch = env, states, seed, batch
+        self.pixels: torch.Tensor | None = None
+        self.gt: torch.Tensor | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.pixels is not None
+
+    def load_or_collect(self, path: Path, write: bool) -> None:
+        """Read the set from ``path`` if it is there and whole; else collect it (and write it when ``write``)."""
+        if path.is_file():
+            try:
+                saved, _ = load_state(path, FORMAT, self.env.device)
+                self.pixels, self.gt = saved["pixels"], saved["gt"]
+                return
+            except StateFileError:
+                pass  # collected again below: it is a function of the seed
+        self.collect()
+        if write:
+            save_state(path, {"pixels": self.pixels, "gt": self.gt}, FORMAT, {"states": self.states, "seed": self.seed})
+
+    @torch.no_grad()
+    def collect(self) -> None:
+        """Frames and ground truth from a random-policy rollout (seeded), then every world is reset."""
+        env, device = self.env, self.env.device
+        gen = torch.Generator(device=device)
+        gen.manual_seed(self.seed)
+        worlds = env.num_envs
+        per_step = min(max(1, math.ceil(self.states / 16)), worlds)
+        steps = math.ceil(self.states / per_step)
+        frames, gts = [], []
+        for _ in range(steps):
+            actions = torch.rand((worlds, env.num_actions), generator=gen, device=device) * 2 - 1
+            env.step(actions)
+            idx = torch.randperm(worlds, generator=gen, device=device)[:per_step]
+            frames.append(env.render().pixels.index_select(0, idx).clone())
+            gts.append(env.gt_reward().index_select(0, idx).clone())
+        self.pixels = torch.cat(frames)[: self.states]
+        self.gt = torch.cat(gts)[: self.states]
+        env.reset()
+
+    @torch.no_grad()
+    def epic(self, reward_model: Any) -> float:
+        """EPIC distance of ``reward_model`` on the set (NaN for a constant reward, which has no correlation)."""
+        scores = torch.cat([reward_model.reward(chunk) for chunk in self.pixels.split(self.batch)])
+        try:
+            return float(epic_distance(scores, self.gt))
+        except ValueError:
+            return float("nan")

@@ -1,0 +1,54 @@
+"""Which reward model a run uses and how it is built: the ``--vlm`` name resolved (``auto``: LAION ViT-B-16 when
+its weights are on disk, else the embedded saft-tiny), the task's prompts, LoRA on, the run's seed.
+
+Evaluation and the experiments build reward models through these same two functions, so that a checkpoint's
+adapters always load into the model they were trained on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from saft_warp import envs
+from saft_warp.vlm import load_reward_model, tiny
+from saft_warp.vlm.openclip import cached_weights_file
+
+#: The backbone ``--vlm auto`` prefers, when its weights are on disk.
+PAPER_BACKBONE = ("ViT-B-16", "laion2b_s34b_b88k")
+
+
+def split_vlm_name(name: str) -> tuple[str, str | None]:
+    """'ViT-B-16:laion2b_s34b_b88k' -> (architecture, tag); names without a tag (or hf-hub:...) pass through."""
+    if name.startswith("hf-hub:") or ":" not in name or Path(name).exists():
+        return name, None
+    arch, tag = name.rsplit(":", 1)
+    return arch, tag or None
+
+
+def default_vlm(vlm: str, vlm_checkpoint: str | None = None) -> str:
+    """``vlm`` itself, or for ``auto``: LAION ViT-B-16 if its weights are on disk (or a checkpoint is given),
+    else the embedded saft-tiny model that ships in assets/vlm/."""
+    if vlm != "auto":
+        return vlm
+    arch, tag = PAPER_BACKBONE
+    if vlm_checkpoint:
+        return arch
+    found, looked = cached_weights_file(arch, tag)
+    if found:
+        return f"{arch}:{tag}"
+    if tiny.weights_available():
+        return tiny.SAFT_TINY
+    raise ValueError(
+        f"no reward model on disk: the {arch} {tag} weights are not cached (looked in {', '.join(looked)}) and "
+        f"the embedded model ({tiny.default_weights_file()}) is missing; pass --vlm NAME --vlm-checkpoint FILE"
+    )
+
+
+def build_reward_model(task: str, vlm: str, vlm_checkpoint: str | None, alpha: float, seed: int, device: str) -> Any:
+    """The reward model of a run on ``task``: backbone ``vlm`` (resolved), the task's prompts, LoRA adapters."""
+    task_cfg = envs.task_config(task)
+    arch, tag = split_vlm_name(default_vlm(vlm, vlm_checkpoint))
+    return load_reward_model(arch, pretrained=tag, device=device, goal=task_cfg.goal_prompt,
+                             baseline=task_cfg.baseline_prompt, alpha=alpha, checkpoint=vlm_checkpoint, lora=True,
+                             seed=seed)
