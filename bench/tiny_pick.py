@@ -1,10 +1,10 @@
-"""Score saft-tiny weights files (snapshots and final weights of ``train_tiny`` runs) and install the best one.
+"""Score saft-tiny weights files (snapshots and final weights of ``python -m saft_warp.tiny`` runs) and install the best one.
 
     python bench/tiny_pick.py --dest assets/vlm --out bench/results/saft_tiny_pick.json RUN/saft-tiny*.safetensors
 
-Every file is scored here, zero-shot, by ``train_tiny.evaluate`` on each task's evaluation set (2,000 states by
+Every file is scored here, zero-shot, by ``saft_warp.tiny.evaluate.evaluate`` on each task's evaluation set (2,000 states by
 default), so weights trained elsewhere, e.g. on the GPU machine with a small evaluation to save its time, get
-the full protocol. The one that scores best by ``train_tiny.aim_score`` (most tasks with EPIC within
+the full protocol. The one that scores best by ``saft_warp.tiny.evaluate.aim_score`` (most tasks with EPIC within
 [0.2, 0.45], then the least summed distance of the others to that range; the later file on ties) is copied to
 ``DEST/saft-tiny.safetensors`` with its report ``DEST/saft-tiny.json`` (training figures from the file's
 metadata, the loss curve from its run's report where one lies beside it). ``--out`` gets every file's scores.
@@ -23,9 +23,9 @@ from pathlib import Path
 
 from results_file import write_results
 
-from saft_warp import devices
+from saft_warp import devices, envs
 from saft_warp.vlm.tiny import read_weights
-from saft_warp.vlm.train_tiny import AIM, DEFAULT_TASKS, aim_score, evaluate
+from saft_warp.tiny.evaluate import AIM, aim_score, evaluate
 
 
 def _atomic_copy(src: Path, dst: Path) -> None:
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     scored = []
     for path, (cfg, info) in zip(files, infos):
         t0 = time.time()
-        tasks = list(info.get("tasks", DEFAULT_TASKS))
+        tasks = list(info.get("tasks", envs.tasks()))
         zero_shot = evaluate(path, tasks, device, args.eval_states, args.sweep_states, args.seed)
         score = aim_score(zero_shot)
         scored.append({"weights": str(path), "steps": info.get("steps"), "tasks_in_aim": score[0],

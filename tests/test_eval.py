@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from saft_warp import envs, train
+from saft_warp import envs
+from saft_warp.rl import checkpoints
+from saft_warp.rl.config import TrainConfig
 from saft_warp.eval import __main__ as eval_cli
 from saft_warp.eval import epic_distance, landscape, pearson, runs, sets
 
@@ -35,16 +37,16 @@ def shared(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def gt_checkpoint(shared) -> Path:
-    cfg = train.TrainConfig(task="cartpole", method="gt", iterations=2, log_dir=str(shared / "runs"), run_name="gt",
+    cfg = TrainConfig(task="cartpole", method="gt", iterations=2, log_dir=str(shared / "runs"), run_name="gt",
                             save_interval=2, **TINY_RUN)
     return runs.run_training(cfg).final_checkpoint
 
 
 @pytest.fixture(scope="module")
 def saft_run(shared) -> runs.RunResult:
-    cfg = train.TrainConfig(task="cartpole", method="saft-cal", iterations=2, log_dir=str(shared / "runs"),
+    cfg = TrainConfig(task="cartpole", method="saft-cal", iterations=2, log_dir=str(shared / "runs"),
                             run_name="saft", save_interval=2, **TINY_RUN)
-    return runs.run_training(cfg, keep_pretrained=True)
+    return runs.run_training(cfg)
 
 
 def tiny_set(shared: Path, gt_checkpoint: Path, **kw) -> sets.EvalSet:
@@ -149,16 +151,13 @@ def test_reach_set_ground_truth_is_the_reward_of_the_state_shown(shared):
     torch.testing.assert_close(scorer.gt_after_set(es.states), es.gt, atol=1e-5, rtol=0)
 
 
-def test_consistent_mask_leaves_out_resets_and_goal_resamples():
-    class Fake:
-        class cfg:
-            goal_resample_steps = 3
-        episode_length_buf = torch.tensor([0, 1, 3, 4, 6])
-
-    dones = torch.tensor([1, 0, 0, 0, 0])
-    assert sets.consistent_mask(Fake, dones).tolist() == [False, True, False, True, False]
-    Fake.cfg.goal_resample_steps = None  # tasks without goals: only the resets go
-    assert sets.consistent_mask(Fake, dones).tolist() == [False, True, True, True, True]
+def test_consistent_states_leave_out_resets_and_goal_resamples():
+    reach = envs.make("reach", 5, device=DEVICE, image_size=(8, 8), goal_resample_steps=3)
+    reach.episode_length_buf = torch.tensor([0, 1, 3, 4, 6], dtype=torch.int32)
+    dones = torch.tensor([1, 0, 0, 0, 0], dtype=torch.int32)
+    assert reach.consistent(dones).tolist() == [False, True, False, True, False]
+    cartpole = envs.make("cartpole", 5, device=DEVICE, image_size=(8, 8))  # no goals: only the resets go
+    assert cartpole.consistent(dones).tolist() == [False, True, True, True, True]
 
 
 def test_rerendered_frames_equal_the_frames_seen_in_the_rollout():
@@ -195,26 +194,26 @@ def test_epic_report_scores_rerendered_frames(shared, gt_checkpoint):
 def test_gt_policy_is_the_checkpoints_actor(gt_checkpoint, saft_run):
     env = envs.make("cartpole", 3, device=DEVICE, image_size=(8, 8))
     policy = sets.load_gt_policy(gt_checkpoint, env, "cartpole")
-    saved = torch.load(gt_checkpoint, weights_only=False)["ppo"]["actor_state_dict"]
+    saved = checkpoints.load(gt_checkpoint).state["ppo"]["actor_state_dict"]
     mine = policy.state_dict()
     assert set(saved) == set(mine) and all(torch.equal(saved[k], mine[k]) for k in saved)
-    with pytest.raises(ValueError, match="not gt"):
+    with pytest.raises(ValueError, match="method 'saft-cal', this run has 'gt'"):
         sets.load_gt_policy(saft_run.final_checkpoint, env, "cartpole")
-    with pytest.raises(ValueError, match="trained on cartpole, not mountaincar"):
+    with pytest.raises(ValueError, match="task 'cartpole', this run has 'mountaincar'"):
         sets.load_gt_policy(gt_checkpoint, envs.make("mountaincar", 2, device=DEVICE, image_size=(8, 8)),
                             "mountaincar")
 
 
-def test_keep_pretrained_run_holds_the_model_before_and_after_saft(saft_run):
-    assert saft_run.pretrained_checkpoint.name == "checkpoint_0.pt"
-    assert saft_run.final_checkpoint.name == "checkpoint_2.pt"
-    before = torch.load(saft_run.pretrained_checkpoint, weights_only=False)["reward_model"]["adapter"]
-    after = torch.load(saft_run.final_checkpoint, weights_only=False)["reward_model"]["adapter"]
+def test_a_saft_run_holds_the_model_before_and_after_saft(saft_run):
+    assert saft_run.pretrained_checkpoint.name == "checkpoint_0.safetensors"
+    assert saft_run.final_checkpoint.name == "checkpoint_2.safetensors"
+    before = checkpoints.load(saft_run.pretrained_checkpoint).state["reward_model"]["adapter"]
+    after = checkpoints.load(saft_run.final_checkpoint).state["reward_model"]["adapter"]
     assert any(not torch.equal(before[k], after[k]) for k in before)  # SAFT updated the adapters
     assert [int(r["iteration"]) for r in saft_run.rows] == [0, 1]
-    again = runs.run_training(train.TrainConfig(**{**TINY_RUN, "task": "cartpole", "method": "saft-cal",
+    again = runs.run_training(TrainConfig(**{**TINY_RUN, "task": "cartpole", "method": "saft-cal",
                                                    "iterations": 2, "log_dir": str(saft_run.run_dir.parent),
-                                                   "run_name": "saft", "save_interval": 2}), keep_pretrained=True)
+                                                   "run_name": "saft", "save_interval": 2}))
     assert again.reused and again.final_checkpoint == saft_run.final_checkpoint
 
 
@@ -304,7 +303,7 @@ def test_cli_landscape_writes_the_figure(shared, saft_run, tmp_path):
     assert image.ndim == 3 and image.shape[1] > image.shape[0] > 100  # three panels side by side
     data = json.loads((tmp_path / "landscape" / "landscape_reach.json").read_text())
     assert np.asarray(data["gt"]).shape == (5, 5)
-    assert set(data["rewards"]) == {"before", "after"} and data["before"].endswith("checkpoint_0.pt")
+    assert set(data["rewards"]) == {"before", "after"} and data["before"].endswith("checkpoint_0.safetensors")
 
 
 @pytest.mark.parametrize("argv,message", [

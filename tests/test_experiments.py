@@ -12,7 +12,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import pytest
 
-from saft_warp import experiments
+from saft_warp.experiments.__main__ import main as experiments_main
 from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
 
 
@@ -34,7 +34,7 @@ def cache(tmp_path_factory) -> Path:
 
 def smoke(name: str, out: Path, cache: Path, *extra: str) -> dict:
     argv = [name, "--quick", "--device", "cpu", "--tiny", "--out-dir", str(out), "--cache-dir", str(cache), *extra]
-    assert experiments.main(argv) == 0
+    assert experiments_main(argv) == 0
     return json.loads((out / name / f"{name}.json").read_text())
 
 
@@ -79,10 +79,10 @@ def test_epic_table_has_before_and_after_for_each_seed(out, cache):
 
 
 def test_a_given_gt_policy_makes_the_policy_half(out, cache, tmp_path):
-    from saft_warp import train
     from saft_warp.eval import runs
+    from saft_warp.rl.config import TrainConfig
 
-    cfg = train.TrainConfig(task="cartpole", method="gt", iterations=1, vlm="tiny-random", device="cpu", num_envs=4,
+    cfg = TrainConfig(task="cartpole", method="gt", iterations=1, vlm="tiny-random", device="cpu", num_envs=4,
                             rollout_steps=4, hidden="16,16", epic_interval=0, log_dir=str(tmp_path), run_name="gt",
                             save_interval=1, quiet=True)
     checkpoint = runs.run_training(cfg).final_checkpoint
@@ -144,7 +144,7 @@ def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
 ])
 def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        experiments.main([*argv, "--out-dir", str(out)] if argv[0] != "nonsense" else argv)
+        experiments_main([*argv, "--out-dir", str(out)] if argv[0] != "nonsense" else argv)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]

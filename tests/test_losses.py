@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from saft_warp import losses
+from saft_warp.saft import losses
 
 
 def rng(seed=0):

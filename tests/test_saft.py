@@ -8,8 +8,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from saft_warp import losses
+from saft_warp.saft import losses
 from saft_warp.saft import (
+    METHODS,
     CalRlrSample,
     CalSample,
     PreferenceSample,
@@ -47,7 +48,7 @@ def give_adapters_weight(rm, seed=1):
 def test_saft_cal_update_changes_only_lora_parameters():
     rm = model()
     before = {n: p.detach().clone() for n, p in rm.clip.named_parameters()}
-    stats = SaftUpdater(rm, "saft-cal").update(CalSample(images(4)))
+    stats = SaftUpdater(rm, ("cal",)).update(CalSample(images(4)))
     assert stats["images"] == 4 * 3 and stats["updates"] == 1
     changed = {n for n, p in rm.clip.named_parameters() if not torch.equal(p.detach(), before[n])}
     assert changed and all("lora_" in n for n in changed)
@@ -59,7 +60,7 @@ def test_pbrl_update_counts_queries_and_uses_oracle_labels():
     first, second = images(5, seed=1), images(5, seed=2)
     gt_first = torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0])
     gt_second = torch.tensor([1.0, 0.0, 2.0, 5.0, 3.0])
-    up = SaftUpdater(rm, "pbrl")
+    up = SaftUpdater(rm, ("bt",))
     assert up.queries == 0
     with torch.no_grad():
         r1, r2 = rm.reward_train(first), rm.reward_train(second)
@@ -80,10 +81,10 @@ def test_saft_samples_carry_no_ground_truth():
     rm = model()
     labelled = PreferenceSample(images(2), images(2, seed=1), torch.zeros(2), torch.ones(2))
     for method in ("saft-cal", "saft-rlr", "saft-cal-rlr"):
-        with pytest.raises(TypeError, match="takes a"):
-            SaftUpdater(rm, method).update(labelled)
-    with pytest.raises(TypeError, match="takes a"):
-        SaftUpdater(rm, "saft-cal").update(PretrainSample(images(2), torch.zeros(2)))
+        with pytest.raises(TypeError, match="take a"):
+            SaftUpdater(rm, METHODS[method].losses).update(labelled)
+    with pytest.raises(TypeError, match="take a"):
+        SaftUpdater(rm, ("cal",)).update(PretrainSample(images(2), torch.zeros(2), (0.0, 1.0)))
 
 
 def test_cal_scores_anchor_augmentations_and_given_negatives():
@@ -95,13 +96,13 @@ def test_cal_scores_anchor_augmentations_and_given_negatives():
     with torch.no_grad():
         r = rm.reward_train(torch.cat([x, x.flip(3), given.flatten(0, 1)]))
     expected = losses.cal_loss(r[:3], r[3:6, None], r[6:].view(3, 2), beta=0.5)
-    stats = SaftUpdater(rm, "saft-cal", cfg).backward(CalSample(x, negatives=given))
+    stats = SaftUpdater(rm, ("cal",), cfg).backward(CalSample(x, negatives=given))
     torch.testing.assert_close(stats["loss"], expected, atol=1e-6, rtol=1e-5)
     # CartPole's plan: the vertical flip as negative, made by the updater
     with torch.no_grad():
         r = rm.reward_train(torch.cat([x, x.flip(3), x.flip(2)]))
     expected = losses.cal_loss(r[:3], r[3:6, None], r[6:, None])
-    stats = SaftUpdater(rm, "saft-cal").backward(CalSample(x))
+    stats = SaftUpdater(rm, ("cal",)).backward(CalSample(x))
     torch.testing.assert_close(stats["loss"], expected, atol=1e-6, rtol=1e-5)
 
 
@@ -112,7 +113,7 @@ def test_rlr_cal_rlr_and_pretrain_losses():
     with torch.no_grad():
         r = rm.reward_train(pixels.flatten(0, 1)).view(2, 6)
     rlr = losses.rlr_loss(r, states, eps=1e-3)
-    stats = SaftUpdater(rm, "saft-rlr").backward(RlrSample(pixels, states))
+    stats = SaftUpdater(rm, ("rlr",)).backward(RlrSample(pixels, states))
     torch.testing.assert_close(stats["loss"], rlr, atol=1e-5, rtol=1e-5)
 
     x = images(2, seed=6)
@@ -120,7 +121,7 @@ def test_rlr_cal_rlr_and_pretrain_losses():
         rc = rm.reward_train(torch.cat([x, x.flip(3), x.flip(2)]))
     cal = losses.cal_loss(rc[:2], rc[2:4, None], rc[4:, None])
     cfg = SaftConfig(cal_weight=1.0, rlr_weight=0.5)
-    stats = SaftUpdater(rm, "saft-cal-rlr", cfg).backward(CalRlrSample(CalSample(x), RlrSample(pixels, states)))
+    stats = SaftUpdater(rm, ("cal", "rlr"), cfg).backward(CalRlrSample(CalSample(x), RlrSample(pixels, states)))
     torch.testing.assert_close(stats["loss"], cal + 0.5 * rlr, atol=1e-5, rtol=1e-5)
 
     gt = torch.tensor([-1.0, 0.0, 3.0])
@@ -128,34 +129,34 @@ def test_rlr_cal_rlr_and_pretrain_losses():
     with torch.no_grad():
         rp = rm.reward_train(y)
     target = 2 * (gt - (-1.0)) / (3.0 - (-1.0)) - 1  # scaled to [-1, 1]
-    stats = SaftUpdater(rm, "pretrain", SaftConfig(reward_range=(-1.0, 3.0))).backward(PretrainSample(y, gt))
+    stats = SaftUpdater(rm, ("pretrain",)).backward(PretrainSample(y, gt, (-1.0, 3.0)))
     torch.testing.assert_close(stats["loss"], (rp - target).square().mean(), atol=1e-6, rtol=1e-5)
 
 
-def _gradient(rm, method, sample, micro_batch, **cfg):
-    up = SaftUpdater(rm, method, SaftConfig(micro_batch=micro_batch, **cfg))
+def _gradient(rm, losses, sample, micro_batch, **cfg):
+    up = SaftUpdater(rm, losses, SaftConfig(micro_batch=micro_batch, **cfg))
     up.optimizer.zero_grad(set_to_none=True)
     up.backward(sample)
     return [p.grad.clone() for p in rm.trainable_parameters()]
 
 
 @pytest.mark.parametrize(
-    "method,make,micro_batches",
+    "losses,make,micro_batches",
     [
-        ("saft-cal", lambda: CalSample(images(5)), (4, 2)),  # whole anchors per micro-batch; 3 images > 2
-        ("saft-rlr", lambda: RlrSample(images(2, 7), torch.randn(2, 7, 2, generator=torch.Generator().manual_seed(1))),
+        (("cal",), lambda: CalSample(images(5)), (4, 2)),  # whole anchors per micro-batch; 3 images > 2
+        (("rlr",), lambda: RlrSample(images(2, 7), torch.randn(2, 7, 2, generator=torch.Generator().manual_seed(1))),
          (7, 3)),
-        ("pbrl", lambda: PreferenceSample(images(5), images(5, seed=1), torch.arange(5.0), torch.zeros(5)), (4, 1)),
+        (("bt",), lambda: PreferenceSample(images(5), images(5, seed=1), torch.arange(5.0), torch.zeros(5)), (4, 1)),
     ],
 )
-def test_micro_batching_gives_the_one_batch_gradient(method, make, micro_batches):
+def test_micro_batching_gives_the_one_batch_gradient(losses, make, micro_batches):
     rm = model(dropout=0.0)  # dropout masks depend on batching; the gradient otherwise must not
     give_adapters_weight(rm)
     sample = make()
-    whole = _gradient(rm, method, sample, 10_000)
+    whole = _gradient(rm, losses, sample, 10_000)
     scale = max(float(g.abs().max()) for g in whole)  # float32 round-off grows with the gradient's size
     for micro in micro_batches:
-        split = _gradient(rm, method, sample, micro)
+        split = _gradient(rm, losses, sample, micro)
         for a, b in zip(whole, split):
             torch.testing.assert_close(b, a, atol=1e-5 * scale, rtol=1e-4)
 
@@ -166,7 +167,7 @@ def test_two_pass_micro_batches_reuse_dropout_masks():
     rm = model(dropout=0.1)
     give_adapters_weight(rm)
     sample = RlrSample(images(9), torch.randn(9, 2, generator=torch.Generator().manual_seed(2)))
-    up = SaftUpdater(rm, "saft-rlr", SaftConfig(micro_batch=4))
+    up = SaftUpdater(rm, ("rlr",), SaftConfig(micro_batch=4))
     torch.manual_seed(3)
     stats = up.backward(sample)
     torch.manual_seed(3)
@@ -178,11 +179,9 @@ def test_two_pass_micro_batches_reuse_dropout_masks():
 
 def test_bad_samples_and_settings_are_clear_errors():
     rm = model()
-    with pytest.raises(ValueError, match="unknown SAFT method"):
-        SaftUpdater(rm, "saft-xyz")
-    with pytest.raises(ValueError, match="reward_range"):
-        SaftUpdater(rm, "pretrain")
-    cal = SaftUpdater(rm, "saft-cal", SaftConfig(negatives=None))
+    with pytest.raises(ValueError, match="unknown adapter losses"):
+        SaftUpdater(rm, ("xyz",))
+    cal = SaftUpdater(rm, ("cal",), SaftConfig(negatives=None))
     with pytest.raises(ValueError, match="negatives"):
         cal.update(CalSample(images(3)))
     with pytest.raises(ValueError, match=r"\(B, n, 3, H, W\)"):
@@ -190,10 +189,10 @@ def test_bad_samples_and_settings_are_clear_errors():
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
         cal.update(CalSample(images(3, 2)))
     with pytest.raises(ValueError, match="states"):
-        SaftUpdater(rm, "saft-rlr").update(RlrSample(images(2, 5), torch.zeros(2, 4, 3)))
+        SaftUpdater(rm, ("rlr",)).update(RlrSample(images(2, 5), torch.zeros(2, 4, 3)))
     with pytest.raises(ValueError, match=r"\(32, 32\)"):
-        SaftUpdater(rm, "saft-cal").update(CalSample(torch.zeros(2, 3, 64, 64)))
+        SaftUpdater(rm, ("cal",)).update(CalSample(torch.zeros(2, 3, 64, 64)))
     with pytest.raises(ValueError, match="gt_second"):
-        SaftUpdater(rm, "pbrl").update(PreferenceSample(images(2), images(2), torch.zeros(2), torch.zeros(3)))
+        SaftUpdater(rm, ("bt",)).update(PreferenceSample(images(2), images(2), torch.zeros(2), torch.zeros(3)))
     with pytest.raises(ValueError, match="micro_batch"):
         SaftConfig(micro_batch=0)

@@ -7,12 +7,12 @@ import dataclasses
 
 import pytest
 
-from saft_warp import train
+from saft_warp.rl.config import TrainConfig
 from saft_warp.eval.runs import GtPolicyConfig
 from saft_warp.eval.sets import EvalSetConfig
 from saft_warp.settings import add_flags, setting
 from saft_warp.vlm.tiny import TinyConfig
-from saft_warp.vlm.train_tiny import TinyTrainConfig
+from saft_warp.tiny.trainer import TinyTrainConfig
 
 
 @dataclasses.dataclass
@@ -49,6 +49,6 @@ def test_help_is_the_doc():
         assert "--" + f.name in text and f.metadata["doc"] in text
 
 
-@pytest.mark.parametrize("config", [train.TrainConfig, TinyTrainConfig, TinyConfig, GtPolicyConfig, EvalSetConfig])
+@pytest.mark.parametrize("config", [TrainConfig, TinyTrainConfig, TinyConfig, GtPolicyConfig, EvalSetConfig])
 def test_every_config_field_has_a_doc(config):
     assert all(f.metadata.get("doc") for f in dataclasses.fields(config))

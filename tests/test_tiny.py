@@ -12,7 +12,7 @@ import torch
 
 from saft_warp import devices, envs
 from saft_warp.vlm import WeightsNotFoundError, load_backbone, load_reward_model
-from saft_warp.vlm.captions import CaptionVocabulary, caption_task, captioned_tasks
+from saft_warp.tiny.captions import CaptionVocabulary, caption_task, captioned_tasks
 from saft_warp.vlm.tiny import (
     TinyConfig,
     build_model,
@@ -20,7 +20,8 @@ from saft_warp.vlm.tiny import (
     load_tiny,
     save_weights,
 )
-from saft_warp.vlm.train_tiny import TinyTrainConfig, check_config, render_task, train
+from saft_warp.tiny.data import render_task
+from saft_warp.tiny.trainer import TinyTrainConfig, check_config, train
 
 TASKS = ("cartpole", "mountaincar", "reach", "repose")
 SWEEP = 24
@@ -29,7 +30,7 @@ SWEEP = 24
 def require_shipped_weights():
     path = default_weights_file()
     assert path.is_file(), (
-        f"saft-tiny's shipped weights are missing: {path}. Train them with `python -m saft_warp.vlm.train_tiny "
+        f"saft-tiny's shipped weights are missing: {path}. Train them with `python -m saft_warp.tiny "
         f"--out {path}` and commit the file with its model card (assets/vlm/README.md)."
     )
     return path
@@ -84,7 +85,7 @@ def rendered_sweep(task, rm):
     ground truth along it (the paper's formulas, written out here)."""
     if task == "repose":
         # The pink face turned from up to down; rendered with the cube alone, as the paper's EPIC set is.
-        from saft_warp.envs.repose import CubeScene
+        from saft_warp.envs.repose_cube import CubeScene
 
         angle = torch.linspace(0.0, math.pi, SWEEP)
         scene = CubeScene(SWEEP, device="cpu", image_size=rm.image_size, normalization=(rm.mean, rm.std))
@@ -218,8 +219,8 @@ def test_reach_captions_grade_distance_and_direction_as_the_image_shows_them():
 
 
 def test_repose_captions_name_the_face_the_top_camera_sees():
-    from saft_warp.envs.repose import CubeScene
-    from saft_warp.vlm.captions import repose_groups
+    from saft_warp.envs.repose_cube import CubeScene
+    from saft_warp.tiny.captions import repose_groups
 
     describer = caption_task("repose")
     angles = torch.tensor([0.0, math.radians(25), math.radians(50), math.pi / 2, math.pi])
@@ -276,7 +277,7 @@ def test_train_tiny_quick_writes_weights_that_load(tmp_path):
 
 
 def test_aim_score_counts_tasks_in_range_then_the_distance_outside():
-    from saft_warp.vlm.train_tiny import aim_score
+    from saft_warp.tiny.evaluate import aim_score
 
     def rows(*epics):
         return {f"t{i}": {"epic": e} for i, e in enumerate(epics)}
@@ -367,7 +368,7 @@ def test_bad_input_is_refused(tmp_path, monkeypatch):
     from saft_warp.vlm import tiny
 
     monkeypatch.setattr(tiny, "default_weights_file", lambda: tmp_path / "absent.safetensors")
-    with pytest.raises(WeightsNotFoundError, match="train_tiny"):
+    with pytest.raises(WeightsNotFoundError, match="saft_warp.tiny"):
         load_backbone("saft-tiny")
     monkeypatch.undo()
     other = tmp_path / "other.safetensors"

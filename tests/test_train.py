@@ -13,6 +13,10 @@ import pytest
 import torch
 
 from saft_warp import train
+from saft_warp.rl import checkpoints
+from saft_warp.rl.reward_env import VLMRewardEnv
+from saft_warp.rl.trainer import Trainer
+from saft_warp.saft.methods import METHODS
 
 # Small enough for seconds per run: 4 worlds, 4-step rollouts, the 32 px random-initialised open_clip model.
 SMALL = ["--vlm", "tiny-random", "--device", "cpu", "--num-envs", "4", "--rollout-steps", "4", "--pretrain-updates",
@@ -52,7 +56,7 @@ def test_every_method_runs_and_writes_logs_and_checkpoints(tmp_path, task, metho
     if method == "pbrl":
         # ceil(4 pairs / 3 step pairs) = 2 worlds per step pair: 6 queries per rollout, counted across rollouts
         assert [int(r["queries"]) for r in progress] == [6, 12]
-    assert (run_dir / "checkpoint_2.pt").is_file()
+    assert (run_dir / "checkpoint_2.safetensors").is_file()
     assert (run_dir / "config.json").is_file()
     assert any(run_dir.glob("events.out.tfevents.*"))
     if method != "gt":
@@ -92,7 +96,7 @@ def test_resume_continues_with_identical_losses(tmp_path, task, method):
         assert {k: ra[k] for k in keys} == {k: rb[k] for k in keys}
 
 
-def _final_parameters(trainer: train.Trainer) -> list[torch.Tensor]:
+def _final_parameters(trainer: Trainer) -> list[torch.Tensor]:
     policy = [p.detach().clone() for p in trainer.runner.alg.actor.parameters()]
     adapters = [p.detach().clone() for p in trainer.reward_model.trainable_parameters()]
     return policy + adapters
@@ -107,10 +111,10 @@ def test_ground_truth_never_reaches_the_saft_phase(tmp_path, method):
         argv = [*SMALL, "--log-dir", str(tmp_path), "--run-name", f"{method}-{poison}", "--method", method,
                 "--iterations", "3"]
         cfg = train.parse_config(argv, train.build_parser())
-        trainer = train.Trainer(cfg)
+        trainer = Trainer(cfg)
         if poison:
             env = trainer.env
-            clean_step, clean_pretrain = env.step, trainer.pretrain
+            clean_step, clean_pretrain = env.step, trainer._pretrain
 
             def pretrain_then_poison(*a, **k):
                 clean_pretrain(*a, **k)  # pretraining may use the ground truth: it is the operating point
@@ -123,7 +127,7 @@ def test_ground_truth_never_reaches_the_saft_phase(tmp_path, method):
                 env.step = poisoned_step
                 env.gt_reward = lambda: torch.full((env.num_envs,), float("nan"))
 
-            trainer.pretrain = pretrain_then_poison
+            trainer._pretrain = pretrain_then_poison
         trainer.run()
         results.append(_final_parameters(trainer))
         if poison:
@@ -136,7 +140,7 @@ def test_ground_truth_never_reaches_the_saft_phase(tmp_path, method):
 def test_sigterm_saves_a_checkpoint_first(tmp_path, monkeypatch):
     cfg = train.parse_config([*SMALL, "--log-dir", str(tmp_path), "--run-name", "killed", "--method", "saft-cal",
                               "--iterations", "10"], train.build_parser())
-    trainer = train.Trainer(cfg)
+    trainer = Trainer(cfg)
     iteration = trainer.iteration
 
     def iteration_then_kill(it, *a):
@@ -149,9 +153,9 @@ def test_sigterm_saves_a_checkpoint_first(tmp_path, monkeypatch):
     with pytest.raises(SystemExit) as exit_info:
         trainer.run()
     assert exit_info.value.code == 128 + signal.SIGTERM
-    assert (tmp_path / "killed" / "checkpoint_2.pt").is_file()
+    assert (tmp_path / "killed" / "checkpoint_2.safetensors").is_file()
     assert signal.getsignal(signal.SIGTERM) is not trainer.stop._handle  # handlers restored
-    assert train.find_checkpoint(str(tmp_path / "killed")).name == "checkpoint_2.pt"
+    assert checkpoints.resolve(tmp_path / "killed").name == "checkpoint_2.safetensors"
 
 
 def test_video_is_written(tmp_path):
@@ -174,11 +178,11 @@ def test_first_line_names_the_reward_model(tmp_path, capsys):
     [
         (["--task", "pendulum"], "invalid choice: 'pendulum'"),
         (["--method", "magic"], "invalid choice: 'magic'"),
-        (["--num-envs", "0"], "--num-envs must be >= 1"),
+        (["--num-envs", "0"], "--num-envs: must be an integer >= 1, got 0"),
         (["--resume", "/nonexistent/run"], "no such checkpoint"),
         (["--vlm-checkpoint", "/nonexistent/weights.pt"], "no such file"),
         (["--vlm", "no-such-backbone", "--iterations", "0"], "no-such-backbone"),
-        (["--reward-scale", "0"], "--reward-scale must be a positive number"),
+        (["--reward-scale", "0"], "--reward-scale: must be a finite number > 0, got 0.0"),
         (["--device", "gpu"], "--device must be cpu, cuda, cuda:N or auto, got 'gpu'"),
     ],
 )
@@ -194,7 +198,7 @@ def test_reward_scale_scales_what_ppo_trains_on_and_not_the_logs():
     from saft_warp import envs
 
     env = envs.make("cartpole", 4, device="cpu", seed=3)
-    wrapped = train.VLMRewardEnv(env, "gt", None, None, None, reward_scale=0.01)
+    wrapped = VLMRewardEnv(env, METHODS["gt"], None, None, reward_scale=0.01)
     env.reset()
     actions = torch.full((4, 1), 2.0)
     _, rewards, _, _ = wrapped.step(actions)
@@ -224,9 +228,9 @@ def test_help_explains_every_flag(capsys):
 
 
 def test_default_reward_model_is_the_embedded_one_without_laion_weights(tmp_path, capsys, monkeypatch):
-    from saft_warp.vlm import backbones
+    from saft_warp.rl import models
 
-    monkeypatch.setattr(backbones, "cached_weights_file", lambda arch, tag, cache_dir=None: (None, ["nowhere"]))
+    monkeypatch.setattr(models, "cached_weights_file", lambda arch, tag, cache_dir=None: (None, ["nowhere"]))
     argv = [a for a in SMALL if a != "tiny-random" and a != "--vlm"]
     assert train.main([*argv, "--log-dir", str(tmp_path), "--method", "base", "--iterations", "1"]) == 0
     assert capsys.readouterr().out.splitlines()[0] == "reward model: saft-tiny"

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from saft_warp import losses
+from saft_warp.saft import losses
 from saft_warp.vlm import (
     FastPathConfig,
     LoraSettings,
@@ -155,8 +155,9 @@ def test_lora_on_vit_b16_has_184320_parameters_on_the_mlps_of_the_image_tower_on
     assert all(p.requires_grad == (id(p) in trainable_ids) for p in named.values())
     assert all("lora_" in n and n.startswith("visual.") for n, p in named.items() if p.requires_grad)
     assert not any("out_proj" in n and "lora" in n for n in named)
-    opt = rm.optimizer()
+    opt = rm.new_optimizer()
     assert isinstance(opt, torch.optim.Adam) and opt.param_groups[0]["lr"] == 1e-6
+    assert rm.new_optimizer(1e-4) is not opt and rm.new_optimizer(1e-4).param_groups[0]["lr"] == 1e-4
 
 
 def test_optimizer_step_changes_only_lora_parameters():
@@ -166,7 +167,7 @@ def test_optimizer_step_changes_only_lora_parameters():
     r0 = rm.reward(x)  # merges the initial adapters into the no-grad path
     loss = rm.reward_train(x).mean()
     loss.backward()
-    rm.optimizer().step()
+    rm.new_optimizer().step()
     changed = {n for n, p in rm.clip.named_parameters() if not torch.equal(p.detach(), before[n])}
     assert changed, "the step changed nothing"
     assert all("lora_" in n for n in changed)
@@ -195,7 +196,7 @@ def test_one_cal_step_tightens_positives_and_spreads_negatives():
     r = rm.reward_train(torch.cat([x, pos, neg]))
     loss = losses.cal_loss(r[:8], r[8:16, None], r[16:, None], beta=0.5)
     loss.backward()
-    rm.optimizer().step()
+    rm.new_optimizer().step()
     pos1, neg1 = spreads(rm.reward)
     assert pos1 < pos0
     assert neg1 > neg0
@@ -205,7 +206,7 @@ def test_adapter_save_load_round_trip(tmp_path):
     rm = tiny(lora=LoraSettings(lr=1e-3))
     x = smooth_images(5)
     rm.reward_train(x).sum().backward()
-    rm.optimizer().step()
+    rm.new_optimizer().step()
     rm.save_adapter(tmp_path / "adapter")
     assert (tmp_path / "adapter" / "adapter_model.safetensors").is_file()
     config = json.loads((tmp_path / "adapter" / "adapter_config.json").read_text())
@@ -221,7 +222,7 @@ def test_adapter_save_load_round_trip(tmp_path):
     other = tiny(lora=LoraSettings(lr=1e-3))
     other.load_state_dict(state)
     assert torch.equal(other.reward(x), rm.reward(x))
-    assert other.optimizer().state_dict()["state"].keys() == rm.optimizer().state_dict()["state"].keys()
+    assert set(state) == {"backbone", "lora", "adapter"}  # optimisers belong to their updaters
 
 
 def test_local_checkpoint_directory_loads_the_same_model(tmp_path):

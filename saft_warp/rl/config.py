@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from saft_warp import devices, envs
@@ -90,6 +91,15 @@ def check(cfg: TrainConfig) -> None:
     if cfg.hidden is not None:
         parse_hidden(cfg.hidden)
     devices.check(cfg.device)
+    log_dir = Path(cfg.log_dir)
+    if log_dir.exists() and not log_dir.is_dir():
+        raise ValueError(f"--log-dir {cfg.log_dir} is a file, not a folder")
+    if cfg.vlm_checkpoint is not None and not Path(cfg.vlm_checkpoint).exists():
+        raise ValueError(f"--vlm-checkpoint {cfg.vlm_checkpoint}: no such file or folder")
+    if cfg.resume is not None and not Path(cfg.resume).exists():
+        raise ValueError(f"--resume {cfg.resume}: no such checkpoint file or run folder")
+    if cfg.run_name is not None and (not cfg.run_name or "/" in cfg.run_name or cfg.run_name in (".", "..")):
+        raise ValueError(f"--run-name must be a plain folder name, got {cfg.run_name!r}")
 
 
 def parse_hidden(text: str) -> tuple[int, ...]:

@@ -27,15 +27,18 @@ class RunningStats:
         self.ep_vlm = torch.zeros(num_envs, dtype=torch.float64, device=device)
         self.done_gt, self.done_vlm, self.done_count = z(), z(), z()
         self.sum_gt, self.sum_vlm, self.steps = z(), z(), 0
-        self.nonfinite_reward, self.nonfinite_obs = z(), z()
+        self.nonfinite_reward, self.nonfinite_gt, self.nonfinite_obs = z(), z(), z()
         self.logs: dict[str, torch.Tensor] = {}
         self.log_steps = 0
         self.last_gt_return = float("nan")
         """Mean return of the episodes that ended in the latest iteration that ended any (for the progress bar)."""
 
-    def add(self, gt: torch.Tensor, vlm: torch.Tensor, dones: torch.Tensor, obs: torch.Tensor, log: dict) -> None:
+    def add(self, gt: torch.Tensor, vlm: torch.Tensor, reward: torch.Tensor, dones: torch.Tensor, obs: torch.Tensor,
+            log: dict) -> None:
+        """One step: the ground truth, the VLM's reward, the reward PPO trains on (one of the two), ..."""
         d = dones.to(torch.float64)
-        self.nonfinite_reward += (~torch.isfinite(vlm)).sum() + (~torch.isfinite(gt)).sum()
+        self.nonfinite_reward += (~torch.isfinite(reward)).sum()
+        self.nonfinite_gt += (~torch.isfinite(gt)).sum()
         self.nonfinite_obs += (~torch.isfinite(obs)).sum()
         self.ep_gt += gt
         self.ep_vlm += vlm
@@ -58,7 +61,7 @@ class RunningStats:
         keys = sorted(self.logs)
         device = self.sum_gt.device
         scalars = (self.done_gt, self.done_vlm, self.done_count, self.sum_gt, self.sum_vlm, self.nonfinite_reward,
-                   self.nonfinite_obs)
+                   self.nonfinite_gt, self.nonfinite_obs)
         flat = torch.stack([*scalars, torch.tensor(float(self.steps), dtype=torch.float64, device=device),
                             *[torch.as_tensor(self.logs[k], dtype=torch.float64, device=device) / world for k in keys]])
         dist.all_reduce(flat, op=dist.ReduceOp.SUM)
@@ -77,6 +80,7 @@ class RunningStats:
             "vlm_return": float(self.done_vlm) / count if count else float("nan"),
             "episodes": count,
             "nonfinite_rewards": float(self.nonfinite_reward),
+            "nonfinite_gt": float(self.nonfinite_gt),
             "nonfinite_observations": float(self.nonfinite_obs),
         }
         if count:
@@ -84,7 +88,7 @@ class RunningStats:
         for key, value in self.logs.items():
             out[key.strip("/").replace("/", "_")] = float(value) / max(self.log_steps, 1)
         for total in (self.done_gt, self.done_vlm, self.done_count, self.sum_gt, self.sum_vlm, self.nonfinite_reward,
-                      self.nonfinite_obs):
+                      self.nonfinite_gt, self.nonfinite_obs):
             total.zero_()
         self.steps, self.logs, self.log_steps = 0, {}, 0
         return out
@@ -165,7 +169,7 @@ class VLMRewardEnv:
                 # ReposeCube's hard negative is the same state seen from the opposite camera (re-rendered).
                 view = self.env.render(camera="opposite").pixels if scfg.view_negative else None
                 self.sampler.observe(pixels, states=states, gt=gt if self.method.asks_oracle else None, view=view)
-        self.stats.add(gt, vlm, dones, obs["policy"], extras.get("log", {}))
+        self.stats.add(gt, vlm, rewards, dones, obs["policy"], extras.get("log", {}))
         if self.reward_scale != 1.0:
             if self._scaled is None:
                 self._scaled = torch.empty_like(rewards)

@@ -149,7 +149,7 @@ class Trainer:
                              f"{self.rank.world_size}; resume with the same number of processes")
         self.resume_from = ckpt
         self.run_dir = ckpt.path.parent
-        changes = {name: getattr(cfg, name) for name in RESUME_MAY_CHANGE if name != "iterations"}
+        changes = {name: getattr(cfg, name) for name in RESUME_MAY_CHANGE if name not in ("iterations", "resume")}
         return dataclasses.replace(saved, **changes, iterations=cfg.iterations or saved.iterations,
                                    resume=str(ckpt.path))
 
@@ -212,13 +212,13 @@ class Trainer:
         """The lines a run starts with: where it writes, what rewards it, what learns on it."""
         p, env = self.ppo, self.env
         return [
-            f"run folder: {self.run_dir}",
             f"reward model: {self.vlm_name or 'none (the ground truth is the reward)'}",
             f"policy: rsl-rl PPO, preset {self.cfg.ppo}: MLP {'x'.join(map(str, p.hidden))} {p.activation}, "
             f"{p.epochs} epoch(s) x {p.minibatches} mini-batch(es), lr {p.lr:g} ({p.schedule}), gamma {p.gamma}, "
             f"lambda {p.lam}, clip {p.clip}, entropy {p.entropy_coef:g}, init std {p.init_std:g}, obs norm "
             f"{'on' if p.obs_normalization else 'off'}, reward x{p.reward_scale:g}; {env.num_obs} observations, "
             f"{env.num_actions} actions in [-{env.cfg.action_limit:g}, {env.cfg.action_limit:g}]",
+            f"run folder: {self.run_dir}",
             "settings: " + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(self.cfg).items()),
         ]
 
@@ -319,6 +319,8 @@ class Trainer:
                 self.eval_set.load_or_collect(self.run_dir / "eval_set.safetensors", write=main)
             if self.pretrainer is not None and not self.pretrainer.finished:
                 self._pretrain(writer)
+            elif self.reward_model is not None and self.resume_from is None:
+                self.save(0)  # the operating point, here without pretraining: the adapters before any update
             last = self._iterations(writer)
             if cfg.video and main:
                 print(f"video: {write_video(self)}", flush=True)
@@ -437,7 +439,7 @@ class Trainer:
         """Stop the run with one line when anything it computes is no longer finite (nothing bad is saved)."""
         problems = []
         if row["nonfinite_rewards"]:
-            problems.append(f"{row['nonfinite_rewards']:.0f} non-finite rewards")
+            problems.append(f"{row['nonfinite_rewards']:.0f} non-finite {'VLM ' if self.method.uses_vlm else ''}rewards")
         if row["nonfinite_observations"]:
             problems.append(f"{row['nonfinite_observations']:.0f} non-finite observations")
         bad_losses = [k for k, v in self.runner.alg.last_losses.items() if not math.isfinite(float(v))]
