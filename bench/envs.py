@@ -122,12 +122,14 @@ def bench_sensor_camera(env, size: int, device, args, actions) -> tuple[dict, di
     common = {"graph": graph is not None, "graph_error": error}
     result = ({"env_steps_per_s": rate, "steps": steps, **common},
               {"env_steps_per_s": only, "steps": only_steps, **common})
-    del sensor, color, rays, graph
+    # Release the buffers before collecting: rebound, not deleted, as ``frame`` and ``render`` above name them.
+    sensor = color = rays = graph = None
     gc.collect()
     return result
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, with world counts, sizes and timing left unset filled in (smaller with --quick)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--quick", action="store_true", help="tiny sizes and few steps (to check the script)")
@@ -139,88 +141,110 @@ def main() -> None:
     parser.add_argument("--min-steps", type=int, default=None, help="steps timed per measurement at least (20)")
     parser.add_argument("--out", default=None, help="JSON path; default bench/results/envs.json, none with --quick")
     args = parser.parse_args()
-
-    wp.config.quiet = True
-    device = wp.get_device(args.device)
-    worlds = args.worlds or ([4, 16] if args.quick else [1024, 4096, 16384])
-    sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 224])
+    args.worlds = args.worlds or ([4, 16] if args.quick else [1024, 4096, 16384])
+    args.sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 224])
     args.min_time = args.min_time if args.min_time is not None else (0.02 if args.quick else 0.3)
     args.min_steps = args.min_steps if args.min_steps is not None else (4 if args.quick else 20)
+    return args
+
+
+def record(results: list, task: str, n: int, size: int | None, what: str, row: dict) -> None:
+    """Add one measurement to ``results``, with its milliseconds per step, and print its line of the table."""
+    row = {"task": task, "worlds": n, "size": size, "measurement": what, **row}
+    row["ms_per_step"] = 1e3 * n / row["env_steps_per_s"]
+    results.append(row)
+    note = "" if row.get("graph", True) else f"  (no graph: {row.get('graph_error')})"
+    print(f"{task:<12} {n:>6} {size or '-':>5} {what:<14} {row['env_steps_per_s']:>14,.0f} "
+          f"{row['ms_per_step']:>9.3f}{note}")
+
+
+def measure_task(task: str, n: int, device, args, results: list) -> None:
+    """Every measurement of ``task`` at ``n`` worlds: one env per image size, the physics-only ones at the first."""
+    for i, size in enumerate(args.sizes):
+        env = make_env(task, n, size, args)
+        actions = random_actions(env)
+        if i == 0:
+            if task == "cartpole":
+                record(results, task, n, None, "bare_solver", bench_bare_solver(env, device, args))
+            record(results, task, n, None, "env_physics", bench_env(env, device, args, actions))
+        if task == "cartpole" and not args.no_sensor_camera:
+            with_camera, camera_only = bench_sensor_camera(env, size, device, args, actions)
+            record(results, task, n, size, "sensor_camera", with_camera)
+            record(results, task, n, size, "sensor_only", camera_only)
+        env.render_in_step()
+        record(results, task, n, size, "env_render", bench_env(env, device, args, actions))
+        record(results, task, n, size, "render_only", bench_render_only(env, device, args))
+        del env, actions
+        gc.collect()
+        if device.is_cuda:
+            torch.cuda.empty_cache()
+
+
+def rate(results: list, task: str, n: int, size: int | None, what: str) -> float | None:
+    """The env-steps/s of one measurement in ``results``; None where it was not measured."""
+    for row in results:
+        if (row["task"], row["worlds"], row["size"], row["measurement"]) == (task, n, size, what):
+            return row["env_steps_per_s"]
+    return None
+
+
+def cartpole_targets(results: list, worlds: list[int], sizes: list[int]) -> list[dict]:
+    """The issue's targets for CartPole, each with its measured value and whether it is met (where measured)."""
+    # Full step >= 80 % of the bare solver at every N; physics + 128x128 RGB >= 1.5 M env-steps/s at 1024 worlds
+    # and >= 2x the SensorCamera loop.
+    targets = []
+    for n in worlds:
+        ratio = rate(results, "cartpole", n, None, "env_physics") / rate(results, "cartpole", n, None, "bare_solver")
+        targets.append({"what": f"env_physics / bare_solver at {n} worlds", "value": ratio, "target": 0.8,
+                        "met": ratio >= 0.8})
+    n0 = 1024 if 1024 in worlds else worlds[0]
+    s0 = 128 if 128 in sizes else sizes[0]
+    ours = rate(results, "cartpole", n0, s0, "env_render")
+    targets.append({"what": f"env_render {s0}px at {n0} worlds [env-steps/s]", "value": ours, "target": 1.5e6,
+                    "met": ours >= 1.5e6})
+    theirs = rate(results, "cartpole", n0, s0, "sensor_camera")
+    if theirs is not None:
+        targets.append({"what": f"env_render / sensor_camera {s0}px at {n0} worlds", "value": ours / theirs,
+                        "target": 2.0, "met": ours / theirs >= 2.0})
+    return targets
+
+
+def cartpole_breakdown(results: list, worlds: list[int], sizes: list[int]) -> list[dict]:
+    """Where the time of a CartPole step goes, in milliseconds per step, at each world count and image size."""
+    breakdown = []
+    for n in worlds:
+        ms = lambda r: 1e3 * n / r if r else None  # noqa: E731
+        solver = ms(rate(results, "cartpole", n, None, "bare_solver"))
+        physics = ms(rate(results, "cartpole", n, None, "env_physics"))
+        for size in sizes:
+            breakdown.append({
+                "worlds": n, "size": size, "solver_ms": solver, "task_kernels_and_launch_ms": physics - solver,
+                "render_ms": ms(rate(results, "cartpole", n, size, "render_only")),
+                "step_and_render_ms": ms(rate(results, "cartpole", n, size, "env_render")),
+                "sensor_camera_frame_ms": ms(rate(results, "cartpole", n, size, "sensor_only")),
+            })
+    return breakdown
+
+
+def main() -> None:
+    args = parse_args()
+    wp.config.quiet = True
+    device = wp.get_device(args.device)
     gpu = devices.label(str(device))
     print(f"device: {gpu} ({device})")
     print(f"{'task':<12} {'worlds':>6} {'size':>5} {'measurement':<14} {'env-steps/s':>14} {'ms/step':>9}")
 
     results = []
-
-    def record(task, n, size, what, row):
-        row = {"task": task, "worlds": n, "size": size, "measurement": what, **row}
-        row["ms_per_step"] = 1e3 * n / row["env_steps_per_s"]
-        results.append(row)
-        note = "" if row.get("graph", True) else f"  (no graph: {row.get('graph_error')})"
-        print(f"{task:<12} {n:>6} {size or '-':>5} {what:<14} {row['env_steps_per_s']:>14,.0f} "
-              f"{row['ms_per_step']:>9.3f}{note}")
-
     started = time.perf_counter()
     for task in args.tasks:
-        for n in worlds:
-            for i, size in enumerate(sizes):
-                env = make_env(task, n, size, args)
-                actions = random_actions(env)
-                if i == 0:
-                    if task == "cartpole":
-                        record(task, n, None, "bare_solver", bench_bare_solver(env, device, args))
-                    record(task, n, None, "env_physics", bench_env(env, device, args, actions))
-                if task == "cartpole" and not args.no_sensor_camera:
-                    with_camera, camera_only = bench_sensor_camera(env, size, device, args, actions)
-                    record(task, n, size, "sensor_camera", with_camera)
-                    record(task, n, size, "sensor_only", camera_only)
-                env.render_in_step()
-                record(task, n, size, "env_render", bench_env(env, device, args, actions))
-                record(task, n, size, "render_only", bench_render_only(env, device, args))
-                del env, actions
-                gc.collect()
-                if device.is_cuda:
-                    torch.cuda.empty_cache()
+        for n in args.worlds:
+            measure_task(task, n, device, args, results)
 
-    def rate(task, n, size, what):
-        for row in results:
-            if (row["task"], row["worlds"], row["size"], row["measurement"]) == (task, n, size, what):
-                return row["env_steps_per_s"]
-        return None
-
-    # The targets of the issue, for CartPole: full step >= 80 % of the bare solver at every N; physics + 128x128
-    # RGB >= 1.5 M env-steps/s at 1024 worlds and >= 2x the SensorCamera loop. Checked where measured.
-    targets = []
-    if "cartpole" in args.tasks:
-        for n in worlds:
-            ratio = rate("cartpole", n, None, "env_physics") / rate("cartpole", n, None, "bare_solver")
-            targets.append({"what": f"env_physics / bare_solver at {n} worlds", "value": ratio, "target": 0.8,
-                            "met": ratio >= 0.8})
-        n0 = 1024 if 1024 in worlds else worlds[0]
-        s0 = 128 if 128 in sizes else sizes[0]
-        ours = rate("cartpole", n0, s0, "env_render")
-        targets.append({"what": f"env_render {s0}px at {n0} worlds [env-steps/s]", "value": ours, "target": 1.5e6,
-                        "met": ours >= 1.5e6})
-        theirs = rate("cartpole", n0, s0, "sensor_camera")
-        if theirs is not None:
-            targets.append({"what": f"env_render / sensor_camera {s0}px at {n0} worlds", "value": ours / theirs,
-                            "target": 2.0, "met": ours / theirs >= 2.0})
+    cartpole = "cartpole" in args.tasks
+    targets = cartpole_targets(results, args.worlds, args.sizes) if cartpole else []
     for t in targets:
         print(f"target {t['what']}: {t['value']:,.3f} (>= {t['target']:,}) {'met' if t['met'] else 'NOT met'}")
-
-    # Where the time of a CartPole step goes, in milliseconds per step, at each world count and image size.
-    breakdown = []
-    if "cartpole" in args.tasks:
-        for n in worlds:
-            ms = lambda r: 1e3 * n / r if r else None  # noqa: E731
-            solver, physics = ms(rate("cartpole", n, None, "bare_solver")), ms(rate("cartpole", n, None, "env_physics"))
-            for size in sizes:
-                breakdown.append({
-                    "worlds": n, "size": size, "solver_ms": solver, "task_kernels_and_launch_ms": physics - solver,
-                    "render_ms": ms(rate("cartpole", n, size, "render_only")),
-                    "step_and_render_ms": ms(rate("cartpole", n, size, "env_render")),
-                    "sensor_camera_frame_ms": ms(rate("cartpole", n, size, "sensor_only")),
-                })
+    breakdown = cartpole_breakdown(results, args.worlds, args.sizes) if cartpole else []
 
     report = {
         "gpu": gpu,
@@ -228,7 +252,8 @@ def main() -> None:
         "versions": {"warp": wp.__version__, "torch": torch.__version__, "newton": __import__("newton").__version__},
         "timing": "wall clock between device synchronisations over consecutive steps after warm-up; env-steps/s "
                   "= worlds x steps / seconds",
-        "settings": {"worlds": worlds, "sizes": sizes, "min_time_s": args.min_time, "min_steps": args.min_steps,
+        "settings": {"worlds": args.worlds, "sizes": args.sizes, "min_time_s": args.min_time,
+                     "min_steps": args.min_steps,
                      "cartpole": {"physics_dt": envs.task_config("cartpole").physics_dt,
                                   "decimation": envs.task_config("cartpole").decimation}},
         "quick": args.quick,

@@ -84,7 +84,7 @@ def bench_ours(scene, size: int, device, reps: int, warmup: int, settings: Rende
         "tile_capacity": renderer.tile_capacity,
         "triangles_per_view": renderer._tri_slots,
     }
-    del renderer
+    renderer = None  # released before collecting; rebound, not deleted, as the lambda above names it
     gc.collect()
     return out
 
@@ -129,7 +129,8 @@ def bench_sensor(scene, size: int, device, reps: int, warmup: int) -> dict:
         "mem_bytes": held,
         "graph": graph is not None,
     }
-    del sensor, color, rays, graph, refit_graph
+    # Release the buffers before collecting: rebound, not deleted, as the closures above name them.
+    sensor = color = rays = graph = refit_graph = None
     gc.collect()
     return out
 
@@ -158,7 +159,8 @@ def agreement(scene, size: int, device) -> dict:
     }
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, with world counts, sizes and repetitions left unset filled in (smaller with --quick)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cuda:0")
     parser.add_argument("--quick", action="store_true", help="tiny sizes and few repetitions (to check the script)")
@@ -169,58 +171,56 @@ def main() -> None:
     parser.add_argument("--segments", type=int, default=RenderSettings.segments, help="segments around round shapes")
     parser.add_argument("--out", default=None, help="JSON path; default bench/results/render.json, none with --quick")
     args = parser.parse_args()
+    args.worlds = args.worlds or ([2, 3] if args.quick else [256, 1024, 4096])
+    args.sizes = args.sizes or ([32, 48] if args.quick else [64, 128, 224])
+    args.reps = args.reps or (2 if args.quick else 30)
+    return args
 
-    wp.config.quiet = True
-    device = wp.get_device(args.device)
-    worlds = args.worlds or ([2, 3] if args.quick else [256, 1024, 4096])
-    sizes = args.sizes or ([32, 48] if args.quick else [64, 128, 224])
-    reps = args.reps or (2 if args.quick else 30)
-    warmup = 1 if args.quick else 5
-    gpu = devices.label(str(device))
 
-    settings = RenderSettings(depth_and_ids=False, tile_size=args.tile_size, segments=args.segments)
-    results, checks = [], {}
-    header = f"{'scene':<22} {'worlds':>6} {'size':>5} {'ours img/s':>12} {'Sensor img/s':>13} {'ratio':>6} " \
-             f"{'+refit':>10} {'ours MB':>8} {'Sensor MB':>9}"
-    print(f"device: {gpu}\n{header}")
-    for n in worlds:
-        for name in SCENES:
-            scene = scenes.build_scene(name, n, device=device)
-            if n == worlds[0]:
-                checks[name] = {s: agreement(scene, s, device) for s in (min(sizes), max(sizes))}
-            for size in sizes:
-                ours = bench_ours(scene, size, device, reps, warmup, settings)
-                sensor = bench_sensor(scene, size, device, reps, warmup)
-                row = {
-                    "scene": name,
-                    "worlds": n,
-                    "size": size,
-                    "ours_images_per_s": ours["images_per_s"],
-                    "sensor_images_per_s": sensor["images_per_s"],
-                    "sensor_refit_images_per_s": sensor["refit_images_per_s"],
-                    "ratio": ours["images_per_s"] / sensor["images_per_s"],
-                    "ours_mem_bytes": ours["mem_bytes"],
-                    "sensor_mem_bytes": sensor["mem_bytes"],
-                    "sensor_graph": sensor["graph"],
-                    "ours_tile_capacity": ours["tile_capacity"],
-                    "triangles_per_view": ours["triangles_per_view"],
-                }
-                results.append(row)
-                print(
-                    f"{name:<22} {n:>6} {size:>5} {row['ours_images_per_s']:>12,.0f} "
-                    f"{row['sensor_images_per_s']:>13,.0f} {row['ratio']:>6.2f} "
-                    f"{row['sensor_refit_images_per_s']:>10,.0f} "
-                    f"{row['ours_mem_bytes'] / 2**20:>8.1f} {row['sensor_mem_bytes'] / 2**20:>9.1f}"
-                )
-            del scene
-            gc.collect()
+def compare_renderers(scene, name: str, n: int, sizes: list[int], device, reps: int, warmup: int,
+                      settings: RenderSettings) -> list[dict]:
+    """Both renderers on one scene at every image size: a row of the table each, printed as it is measured."""
+    rows = []
+    for size in sizes:
+        ours = bench_ours(scene, size, device, reps, warmup, settings)
+        sensor = bench_sensor(scene, size, device, reps, warmup)
+        row = {
+            "scene": name,
+            "worlds": n,
+            "size": size,
+            "ours_images_per_s": ours["images_per_s"],
+            "sensor_images_per_s": sensor["images_per_s"],
+            "sensor_refit_images_per_s": sensor["refit_images_per_s"],
+            "ratio": ours["images_per_s"] / sensor["images_per_s"],
+            "ours_mem_bytes": ours["mem_bytes"],
+            "sensor_mem_bytes": sensor["mem_bytes"],
+            "sensor_graph": sensor["graph"],
+            "ours_tile_capacity": ours["tile_capacity"],
+            "triangles_per_view": ours["triangles_per_view"],
+        }
+        rows.append(row)
+        print(
+            f"{name:<22} {n:>6} {size:>5} {row['ours_images_per_s']:>12,.0f} "
+            f"{row['sensor_images_per_s']:>13,.0f} {row['ratio']:>6.2f} "
+            f"{row['sensor_refit_images_per_s']:>10,.0f} "
+            f"{row['ours_mem_bytes'] / 2**20:>8.1f} {row['sensor_mem_bytes'] / 2**20:>9.1f}"
+        )
+    return rows
 
+
+def speed_targets(results: list[dict]) -> list[dict]:
+    """The ratio targets at 1024 worlds (1.5x at 64 px, 3x at 224 px), each with whether it is met."""
     targets = []
     for row in results:
         if row["worlds"] == 1024 and row["size"] in (64, 224):
             need = 3.0 if row["size"] == 224 else 1.5
             targets.append({"scene": row["scene"], "size": row["size"], "ratio": row["ratio"], "target": need,
                             "met": row["ratio"] >= need})
+    return targets
+
+
+def print_targets_and_checks(targets: list[dict], checks: dict) -> None:
+    """One line per target, then one per agreement check."""
     for t in targets:
         print(f"target {t['scene']} {t['size']}px 1024 worlds: {t['ratio']:.2f}x (>= {t['target']}x) "
               f"{'met' if t['met'] else 'NOT met'}")
@@ -229,6 +229,30 @@ def main() -> None:
             print(f"check {name} {size}px: pixel agreement {c['pixel_agreement']:.4f}, object IoU "
                   f"{c['object_iou']:.4f}, objects fill {100 * c['object_fill']:.1f}% of the image")
 
+
+def main() -> None:
+    args = parse_args()
+    wp.config.quiet = True
+    device = wp.get_device(args.device)
+    warmup = 1 if args.quick else 5
+    gpu = devices.label(str(device))
+
+    settings = RenderSettings(depth_and_ids=False, tile_size=args.tile_size, segments=args.segments)
+    results, checks = [], {}
+    header = f"{'scene':<22} {'worlds':>6} {'size':>5} {'ours img/s':>12} {'Sensor img/s':>13} {'ratio':>6} " \
+             f"{'+refit':>10} {'ours MB':>8} {'Sensor MB':>9}"
+    print(f"device: {gpu}\n{header}")
+    for n in args.worlds:
+        for name in SCENES:
+            scene = scenes.build_scene(name, n, device=device)
+            if n == args.worlds[0]:
+                checks[name] = {s: agreement(scene, s, device) for s in (min(args.sizes), max(args.sizes))}
+            results += compare_renderers(scene, name, n, args.sizes, device, args.reps, warmup, settings)
+            del scene
+            gc.collect()
+
+    targets = speed_targets(results)
+    print_targets_and_checks(targets, checks)
     report = {
         "gpu": gpu,
         "device": str(device),
@@ -241,7 +265,7 @@ def main() -> None:
         "sensor_camera": "color_image only; update in a CUDA graph where capturable; *_refit_* adds bvh_refit_shapes",
         "process_peak_bytes": wp.get_mempool_used_mem_high(device) if device.is_cuda else None,
         "quick": args.quick,
-        "reps": reps,
+        "reps": args.reps,
         "results": results,
         "targets": targets,
         "checks": {name: {str(s): c for s, c in by.items()} for name, by in checks.items()},

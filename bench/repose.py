@@ -26,6 +26,7 @@ from __future__ import annotations
 from results_file import write_results
 from timing import env_steps_per_s
 import argparse
+import functools
 import gc
 import pathlib
 import time
@@ -127,7 +128,8 @@ def measure_worlds(n: int, size: int, device_name: str, min_time: float, min_ste
     record(n, size, "render_only", rate, steps, graph)
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, with the counts, size, episode length and timing left unset filled in (less with --quick)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda:0" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--quick", action="store_true", help="tiny sizes and few steps (to check the script)")
@@ -140,76 +142,94 @@ def main() -> None:
     parser.add_argument("--min-steps", type=int, default=None, help="steps timed per measurement at least (20)")
     parser.add_argument("--out", default=None, help="JSON path; default bench/results/repose.json, none with --quick")
     args = parser.parse_args()
+    args.worlds = args.worlds or ([2] if args.quick else [1024, 4096])
+    args.scale = args.scale if args.scale is not None else ([] if args.quick else [8192, 16384])
+    args.size = args.size or (64 if args.quick else 224)
+    args.episode_steps = args.episode_steps or (6 if args.quick else envs.task_config("repose").episode_length)
+    args.min_time = args.min_time if args.min_time is not None else (0.01 if args.quick else 1.0)
+    args.min_steps = args.min_steps if args.min_steps is not None else (2 if args.quick else 20)
+    return args
 
+
+def record(results: list, n: int, px: int | None, what: str, rate: float, steps: int, graph: bool,
+           error: str | None = None) -> None:
+    """Add one measurement to ``results`` and print its line of the table."""
+    row = {"worlds": n, "size": px, "measurement": what, "env_steps_per_s": rate, "steps": steps,
+           "ms_per_step": 1e3 * n / rate if rate else None, "graph": graph, "graph_error": error}
+    results.append(row)
+    print(f"{n:>6} {px or '-':>5} {what:<15} {rate:>12,.0f} {row['ms_per_step']:>9.3f}  {graph}"
+          + (f" ({error})" if error else ""))
+
+
+def measure_scale(n: int, args: argparse.Namespace, device, results: list) -> None:
+    """Physics alone at ``n`` worlds; a count that fails (out of memory, say) is recorded with its error."""
+    try:
+        env, error = make_env_graph_or_not(n, args.size, args.device)
+        rate, steps = env_steps_per_s(cycling_step(env, action_bank(env)), device, n, args.min_time, args.min_steps)
+        record(results, n, None, "physics", rate, steps, env._use_graph, error)
+        del env
+    except Exception as err:  # noqa: BLE001 - out of memory or a solver limit: record how far it got
+        results.append({"worlds": n, "size": None, "measurement": "physics", "env_steps_per_s": None,
+                        "error": f"{type(err).__name__}: {err}"})
+        print(f"{n:>6} {'-':>5} physics         failed: {type(err).__name__}: {err}")
+
+
+def release(device) -> None:
+    """Free what the last measurement left behind before the next one."""
+    gc.collect()
+    if device.is_cuda:
+        torch.cuda.empty_cache()
+
+
+def save(args: argparse.Namespace, gpu: str, device, started: float, results: list, in_hand: list,
+         done: bool) -> pathlib.Path | None:
+    """Write what is measured so far, so that a run cut off by a time limit keeps its figures."""
+    cfg = envs.task_config("repose")
+    mujoco_warp = __import__("mujoco_warp")
+    report = {
+        "gpu": gpu,
+        "device": str(device),
+        "versions": {"warp": wp.__version__, "torch": torch.__version__, "newton": __import__("newton").__version__,
+                     "mujoco_warp": getattr(mujoco_warp, "__version__", None)},
+        "timing": "wall clock between device synchronisations over consecutive steps after warm-up; env-steps/s "
+                  "= worlds x steps / seconds",
+        "settings": {"worlds": args.worlds, "scale": args.scale, "size": args.size, "physics_dt": cfg.physics_dt,
+                     "decimation": cfg.decimation, "solver_iterations": cfg.solver_iterations,
+                     "ls_iterations": cfg.ls_iterations, "nconmax": cfg.nconmax, "njmax": cfg.njmax,
+                     "min_time_s": args.min_time, "min_steps": args.min_steps},
+        "reference": "Isaac Lab runs this task at 8,192 envs without cameras",
+        "quick": args.quick,
+        "complete": done,
+        "wall_s": time.perf_counter() - started,
+        "results": results,
+        "in_hand": in_hand,
+    }
+    return write_results(report, "repose", args.out, args.quick)
+
+
+def main() -> None:
+    args = parse_args()
     wp.config.quiet = True
     device = wp.get_device(args.device)
-    worlds = args.worlds or ([2] if args.quick else [1024, 4096])
-    scale = args.scale if args.scale is not None else ([] if args.quick else [8192, 16384])
-    size = args.size or (64 if args.quick else 224)
-    episode_steps = args.episode_steps or (6 if args.quick else envs.task_config("repose").episode_length)
-    min_time = args.min_time if args.min_time is not None else (0.01 if args.quick else 1.0)
-    min_steps = args.min_steps if args.min_steps is not None else (2 if args.quick else 20)
     gpu = devices.label(str(device))
     print(f"device: {gpu} ({device})")
     print(f"{'worlds':>6} {'size':>5} {'measurement':<15} {'env-steps/s':>12} {'ms/step':>9}  graph")
 
     started = time.perf_counter()
     results, in_hand = [], []
+    checkpoint = functools.partial(save, args, gpu, device, started, results, in_hand)
+    for i, n in enumerate(args.worlds):
+        measure_worlds(n, args.size, args.device, args.min_time, args.min_steps, functools.partial(record, results),
+                       in_hand if i == 0 else None, args.episode_steps)
+        release(device)
+        checkpoint(done=False)
 
-    def record(n, px, what, rate, steps, graph, error=None):
-        row = {"worlds": n, "size": px, "measurement": what, "env_steps_per_s": rate, "steps": steps,
-               "ms_per_step": 1e3 * n / rate if rate else None, "graph": graph, "graph_error": error}
-        results.append(row)
-        print(f"{n:>6} {px or '-':>5} {what:<15} {rate:>12,.0f} {row['ms_per_step']:>9.3f}  {graph}"
-              + (f" ({error})" if error else ""))
+    for n in args.scale:
+        measure_scale(n, args, device, results)
+        release(device)
+        checkpoint(done=False)
 
-    def save(done: bool) -> pathlib.Path | None:
-        """Write what is measured so far, so that a run cut off by a time limit keeps its figures."""
-        cfg = envs.task_config("repose")
-        mujoco_warp = __import__("mujoco_warp")
-        report = {
-            "gpu": gpu,
-            "device": str(device),
-            "versions": {"warp": wp.__version__, "torch": torch.__version__, "newton": __import__("newton").__version__,
-                         "mujoco_warp": getattr(mujoco_warp, "__version__", None)},
-            "timing": "wall clock between device synchronisations over consecutive steps after warm-up; env-steps/s "
-                      "= worlds x steps / seconds",
-            "settings": {"worlds": worlds, "scale": scale, "size": size, "physics_dt": cfg.physics_dt,
-                         "decimation": cfg.decimation, "solver_iterations": cfg.solver_iterations,
-                         "ls_iterations": cfg.ls_iterations, "nconmax": cfg.nconmax, "njmax": cfg.njmax,
-                         "min_time_s": min_time, "min_steps": min_steps},
-            "reference": "Isaac Lab runs this task at 8,192 envs without cameras",
-            "quick": args.quick,
-            "complete": done,
-            "wall_s": time.perf_counter() - started,
-            "results": results,
-            "in_hand": in_hand,
-        }
-        return write_results(report, "repose", args.out, args.quick)
-
-    for i, n in enumerate(worlds):
-        measure_worlds(n, size, args.device, min_time, min_steps, record, in_hand if i == 0 else None, episode_steps)
-        gc.collect()
-        if device.is_cuda:
-            torch.cuda.empty_cache()
-        save(done=False)
-
-    for n in scale:
-        try:
-            env, error = make_env_graph_or_not(n, size, args.device)
-            rate, steps = env_steps_per_s(cycling_step(env, action_bank(env)), device, n, min_time, min_steps)
-            record(n, None, "physics", rate, steps, env._use_graph, error)
-            del env
-        except Exception as err:  # noqa: BLE001 - out of memory or a solver limit: record how far it got
-            results.append({"worlds": n, "size": None, "measurement": "physics", "env_steps_per_s": None,
-                            "error": f"{type(err).__name__}: {err}"})
-            print(f"{n:>6} {'-':>5} physics         failed: {type(err).__name__}: {err}")
-        gc.collect()
-        if device.is_cuda:
-            torch.cuda.empty_cache()
-        save(done=False)
-
-    out = save(done=True)
+    out = checkpoint(done=True)
     if out is not None:
         print(f"wrote {out} ({time.perf_counter() - started:.0f} s)")
 

@@ -11,7 +11,7 @@ left=${1:?seconds left in the call}; shift
 final=${OUT:?}
 stage=/tmp/stage
 rm -rf "$stage" && mkdir -p "$stage"
-train_job="saft_warp.vlm.train_tiny:300:--device+cuda:0+--images-per-task+2048+--variants+4+--batch+96+--steps+1000+--snapshots+0.5,0.75+--keep+aim+--sweep-states+48+--quiet+--out+/tmp/tiny/saft-tiny.safetensors"
+train_job="saft_warp.tiny:300:--device+cuda:0+--images-per-task+2048+--variants+4+--batch+96+--steps+1000+--snapshots+0.5,0.75+--keep+aim+--sweep-states+48+--quiet+--out+/tmp/tiny/saft-tiny.safetensors"
 experiment_jobs=(
   "saft_warp.experiments:170:epic+--quick+--vlm+saft-tiny+--out-dir+@OUT/results+--cache-dir+/tmp/expcache"
   "saft_warp.experiments:170:policy+--quick+--vlm+saft-tiny+--out-dir+@OUT/results+--cache-dir+/tmp/expcache"

@@ -41,6 +41,18 @@ def to_limits(action: float, lower: float, upper: float) -> float:
     return lower + 0.5 * (a + 1.0) * (upper - lower)
 
 
+@wp.func
+def ground_truth(dtheta: float, reward_offset: float) -> float:
+    """The paper's ground truth, 1 / (dtheta + 0.1) (``saft_warp.envs.repose.ground_truth`` in torch)."""
+    return 1.0 / (dtheta + reward_offset)
+
+
+@wp.func
+def from_limits(q: float, lower: float, upper: float) -> float:
+    """The inverse of :func:`to_limits`: a joint position as the action in [-1, 1] that maps onto it."""
+    return 2.0 * (q - lower) / (upper - lower) - 1.0
+
+
 @wp.kernel
 def repose_joint_targets(
     actions: wp.array2d[float],
@@ -116,7 +128,7 @@ def repose_finish_step(
         # The paper's ground truth on the state the step ended in (before any reset).
         cube = body_q[w * bodies_per_world + cube_body]
         angle = pink_up_angle(wp.transform_get_rotation(cube), pink_normal, up)
-        reward[w] = 1.0 / (angle + reward_offset)
+        reward[w] = ground_truth(angle, reward_offset)
         dtheta[w] = angle
         in_hand[w] = wp.where(wp.length(wp.transform_get_translation(cube) - rest_position) < in_hand_distance,
                               1.0, 0.0)
@@ -132,7 +144,7 @@ def repose_finish_step(
             joint_qd[d0 + hand_dofs[j]] = 0.0
             joint_target_q[q0 + hand_coords[j]] = q
             ema_target[w, j] = q
-            last_action[w, j] = 2.0 * (q - q_lower[j]) / (q_upper[j] - q_lower[j]) - 1.0
+            last_action[w, j] = from_limits(q, q_lower[j], q_upper[j])
         # The cube flat on the palm: a random face up (each with chance 1/6), a random turn about the palm
         # normal, a small random shift, at rest.
         face = face_up_rotations[wp.randi(rng, 0, 6)]
@@ -154,7 +166,7 @@ def repose_finish_step(
             q = joint_q[q0 + hand_coords[j]]
             joint_target_q[q0 + hand_coords[j]] = q
             ema_target[w, j] = q
-            last_action[w, j] = 2.0 * (q - q_lower[j]) / (q_upper[j] - q_lower[j]) - 1.0
+            last_action[w, j] = from_limits(q, q_lower[j], q_upper[j])
     rng_state[w] = rng
     episode_length[w] = length
     # Episodes end by time only, so every done is a time-out.
@@ -204,7 +216,7 @@ def repose_observe(
     for j in range(HAND_JOINTS):
         q = joint_q[q0 + hand_coords[j]]
         qd = joint_qd[d0 + hand_dofs[j]]
-        obs[w, j] = 2.0 * (q - q_lower[j]) / (q_upper[j] - q_lower[j]) - 1.0
+        obs[w, j] = from_limits(q, q_lower[j], q_upper[j])
         obs[w, HAND_JOINTS + j] = joint_vel_scale * qd
         obs[w, 56 + j] = last_action[w, j]
         state[w, j] = q
@@ -236,6 +248,6 @@ def repose_observe(
         # After a reset or a state set from outside the reward describes the new state (a step computes it on the
         # state it ended in, before resets).
         angle = pink_up_angle(r, pink_normal, up)
-        reward[w] = 1.0 / (angle + reward_offset)
+        reward[w] = ground_truth(angle, reward_offset)
         dtheta[w] = angle
         in_hand[w] = wp.where(wp.length(p - rest_position) < in_hand_distance, 1.0, 0.0)

@@ -6,12 +6,13 @@
   one safetensors file: the tensors as safetensors tensors, everything else as JSON in the file's header, with a
   format name and a free ``header`` (what the file belongs to). Loading never unpickles anything: a crafted or
   corrupt file is a :class:`StateFileError` naming the file, not code that runs.
-- :class:`CsvLog`: one row per iteration, rewritten atomically.
+- :class:`CsvLog`: one row per iteration, rewritten atomically; :func:`file_digest`: a file's SHA-256.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -29,6 +30,15 @@ _TUPLE = "__tuple__"
 
 class StateFileError(ValueError):
     """A state file that is missing, corrupt, foreign or of another format."""
+
+
+def file_digest(path: str | os.PathLike, length: int = 16) -> str:
+    """The first ``length`` hex digits of a file's SHA-256 (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:length]
 
 
 def temporary_name(path: Path) -> Path:

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from saft_warp.assets.inertia import link_inertial as inertial_of_shapes
+
 #: Capsule radius of every finger and thumb link [m] (Allegro links are 19.6 x 27.5 mm in section).
 LINK_RADIUS = 0.012
 #: Palm box (along the fingers, across, thickness) [m]; its top face is the palm surface at z = 0.
@@ -163,15 +165,7 @@ def _inertia_about_centre(shape, mass: float) -> np.ndarray:
 
 def link_inertial(link: Link) -> tuple[np.ndarray, np.ndarray]:
     """(centre of mass, inertia tensor about it) of a link, its mass spread over its primitives by volume."""
-    volumes = np.array([_volume(s) for s in link.shapes])
-    masses = link.mass * volumes / volumes.sum()
-    centres = np.array([_centre(s) for s in link.shapes])
-    com = (masses[:, None] * centres).sum(axis=0) / masses.sum()
-    inertia = np.zeros((3, 3))
-    for shape, m, c in zip(link.shapes, masses, centres):
-        offset = c - com
-        inertia += _inertia_about_centre(shape, m) + m * (offset @ offset * np.eye(3) - np.outer(offset, offset))
-    return com, inertia
+    return inertial_of_shapes(link.mass, link.shapes, _volume, _centre, _inertia_about_centre)
 
 
 def finger_chain(name: str, y: float, splay: float) -> Link:

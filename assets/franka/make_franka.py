@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from saft_warp.assets.inertia import link_inertial as inertial_of_shapes
+
 #: Franka's published modified-DH rows: (a_{i-1} [m], d_i [m], alpha_{i-1} [rad]) for joints 1..7.
 DH_ROWS = (
     (0.0, 0.333, 0.0),
@@ -140,15 +142,7 @@ def _inertia_about_centre(shape, mass: float) -> np.ndarray:
 
 def link_inertial(link: Link) -> tuple[np.ndarray, np.ndarray]:
     """(centre of mass, inertia tensor about it) of a link, its mass spread over its primitives by volume."""
-    volumes = np.array([_volume(s) for s in link.shapes])
-    masses = link.mass * volumes / volumes.sum()
-    centres = np.array([_centre(s) for s in link.shapes])
-    com = (masses[:, None] * centres).sum(axis=0) / masses.sum()
-    inertia = np.zeros((3, 3))
-    for shape, m, c in zip(link.shapes, masses, centres):
-        offset = c - com
-        inertia += _inertia_about_centre(shape, m) + m * (offset @ offset * np.eye(3) - np.outer(offset, offset))
-    return com, inertia
+    return inertial_of_shapes(link.mass, link.shapes, _volume, _centre, _inertia_about_centre)
 
 
 def _add_link_contents(body: ET.Element, link: Link) -> None:

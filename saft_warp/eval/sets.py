@@ -39,7 +39,7 @@ from saft_warp import envs
 from saft_warp.envs.repose_cube import CubeScene, ground_truth_of_orientations, random_orientations
 from saft_warp.epic import epic_distance
 from saft_warp.eval.runs import GtPolicyConfig, load_checkpoint, run_training
-from saft_warp.files import StateFileError, load_state, save_state
+from saft_warp.files import StateFileError, file_digest, load_state, save_state
 from saft_warp.rl import checkpoints
 from saft_warp.rl.config import TrainConfig, from_dict, ppo_settings
 from saft_warp.rl.ppo import make_runner, runner_config
@@ -161,14 +161,6 @@ def train_gt_policy(task: str, cfg: GtPolicyConfig, device: str, cache_dir: str 
     return run_training(tcfg, report_every=max(1, cfg.iterations // 4), label="gt policy").final_checkpoint
 
 
-def _file_hash(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
-
-
 def cache_path(cfg: EvalSetConfig, policy_key: str) -> Path:
     """The cache file of a set: readable parts plus a hash of everything that determines the states."""
     key = {"version": CACHE_VERSION, "task": cfg.task, "random": cfg.random_states, "policy": cfg.policy_states,
@@ -194,7 +186,7 @@ def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
             policy_path = train_gt_policy(cfg.task, gt_training or GtPolicyConfig(), cfg.device, cfg.cache_dir)
         else:
             policy_path = checkpoints.newest_loadable(gt_policy, "cpu", {"task": cfg.task, "method": "gt"})[0].path
-    policy_key = _file_hash(policy_path) if policy_path is not None else "none"
+    policy_key = file_digest(policy_path) if policy_path is not None else "none"
     path = cache_path(cfg, policy_key)
     if path.is_file():
         try:

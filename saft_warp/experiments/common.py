@@ -22,24 +22,24 @@ SIZE_NAMES = ("tiny", "quick", "full")
 COMMITTED_RESULTS = "results"
 
 
-def int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one integer")
-    return values
+def _number_list(kind: type, what: str):
+    """argparse type: comma-separated ``kind`` values, at least one, each finite."""
+
+    def parse(text: str) -> list:
+        try:
+            values = [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
+        if not values or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"expected at least one finite value among the {what}, got {text!r}")
+        return values
+
+    parse.__name__ = f"{kind.__name__}_list"
+    return parse
 
 
-def float_list(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
-    return values
+int_list = _number_list(int, "integers")
+float_list = _number_list(float, "numbers")
 
 
 def str_list(text: str) -> list[str]:

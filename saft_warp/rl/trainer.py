@@ -406,6 +406,7 @@ class Trainer:
         if self.rank.world_size > 1:
             self.wrapped.stats.all_reduce()  # the figures of all worlds, not rank 0's alone
         row = {"iteration": it, "env_steps": (it + 1) * cfg.num_envs * cfg.rollout_steps, **self.wrapped.stats.read()}
+        row.update(self._success())
         row["aux_loss"] = figures.get("loss", float("nan"))
         row["queries"] = self.queries
         row["env_steps_per_s"] = cfg.num_envs * cfg.rollout_steps / elapsed
@@ -426,6 +427,17 @@ class Trainer:
             if k != "iteration" and isinstance(v, (int, float)) and math.isfinite(v):
                 writer.add_scalar(f"Train/{k}", v, it)
         return row
+
+    def _success(self) -> dict[str, float]:
+        """The task's success metrics over the iteration (averaged over the ranks of a distributed run: they all
+        hold the same number of worlds)."""
+        figures = self.env.read_success()
+        if self.rank.world_size == 1 or not figures:
+            return figures
+        keys = sorted(figures)
+        values = torch.tensor([figures[k] for k in keys], dtype=torch.float64, device=self.device)
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+        return {k: float(v) / self.rank.world_size for k, v in zip(keys, values)}
 
     def _all_queries(self) -> int:
         if self.rank.world_size == 1:

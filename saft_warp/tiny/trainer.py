@@ -45,6 +45,7 @@ import torch
 from tqdm import tqdm
 
 from saft_warp import devices, envs
+from saft_warp.files import atomic_write_text
 from saft_warp.settings import setting
 from saft_warp.tiny.captions import CaptionVocabulary, captioned_tasks
 from saft_warp.tiny.data import SAMPLERS, jitter_images, render_task
@@ -162,41 +163,17 @@ def train(cfg: TinyTrainConfig) -> dict:
     model_cfg = TinyConfig(image_size=cfg.image_size, patch_size=_patch_for(cfg.image_size))
     torch.manual_seed(cfg.seed)
     started = time.time()
-
     print(f"saft-tiny: {len(tasks)} tasks x {cfg.images_per_task} frames at {cfg.image_size} px on {device}",
           flush=True)
     vocab = CaptionVocabulary(tasks, device=device)
-    data = {}
-    for i, task in enumerate(tasks):
-        t0 = time.time()
-        data[task] = render_task(task, cfg.images_per_task, cfg.variants, cfg.image_size, cfg.jitter, device, vocab,
-                                 cfg.seed + 1000 * i)
-        used = torch.bincount(data[task].groups, minlength=len(vocab.describer(task).group_names))
-        print(f"  {task}: {cfg.images_per_task} frames in {time.time() - t0:.1f} s, "
-              f"{int((used > 0).sum())}/{used.numel()} caption groups used", flush=True)
+    data = _render_all(cfg, tasks, vocab, device)
     data_s = time.time() - started
-
     model = build_model(model_cfg, seed=cfg.seed).to(device).train()
-    tokens = tokenizer(model_cfg)(vocab.captions).to(device)
     n_params = sum(p.numel() for p in model.parameters())
-    optimizer = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
-    loss_fn = open_clip.ClipLoss()
-    mean = torch.tensor(model.visual.preprocess_cfg["mean"], device=device)
-    std = torch.tensor(model.visual.preprocess_cfg["std"], device=device)
-    gen = torch.Generator(device=device)
-    gen.manual_seed(cfg.seed)
     per_task = cfg.batch // len(tasks)
-    cuda = torch.device(device).type == "cuda"
-    budget = cfg.minutes * 60.0
     print(f"  model: {n_params / 1e6:.2f} M parameters, {len(vocab.captions)} distinct captions; training "
           f"{f'{cfg.steps} steps or ' if cfg.steps else ''}{cfg.minutes:g} min, "
           f"batch {per_task * len(tasks)}", flush=True)
-
-    bar = tqdm(total=cfg.steps if cfg.steps else int(budget), disable=cfg.quiet, unit="step" if cfg.steps else "s",
-               dynamic_ncols=True)
-    out = Path(cfg.out)
-    pending = cfg.snapshot_fractions()
-    candidates: list[tuple[Path, dict]] = []  # (weights file, training figures) of every snapshot, then the final
 
     def figures(step: int, seconds: float, loss_value: float) -> dict:
         return {
@@ -207,7 +184,64 @@ def train(cfg: TinyTrainConfig) -> dict:
             "final_loss": round(loss_value, 4), "parameters": n_params, "captions": len(vocab.captions),
         }
 
-    step, losses, t_train = 0, [], time.time()
+    candidates, losses = _train_loop(cfg, model, model_cfg, vocab, data, device, figures)
+    scored = [_score(path, figs, cfg, tasks, device, several=len(candidates) > 1) for path, figs in candidates]
+    out = candidates[-1][0]
+    chosen = scored[-1]
+    if cfg.keep == "aim":
+        chosen = max(reversed(scored), key=lambda c: aim_score(c["zero_shot"]))  # max keeps the first: the later
+        if chosen is not scored[-1]:
+            tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+            shutil.copyfile(chosen["weights"], tmp)
+            os.replace(tmp, out)
+            print(f"  kept the snapshot after {chosen['steps']} steps ({chosen['tasks_in_aim']} of {len(tasks)} "
+                  f"tasks within EPIC {AIM[0]}-{AIM[1]}) as {out}", flush=True)
+    report = {"weights": str(out), "config": dataclasses.asdict(model_cfg), "training": chosen["training"],
+              "loss_curve": losses, "zero_shot": chosen["zero_shot"], "total_seconds": round(time.time() - started, 1),
+              "kept": cfg.keep, "aim": list(AIM),
+              "candidates": [{k: v for k, v in c.items() if k != "training"} for c in scored]}
+    json_path = atomic_write_text(out.with_suffix(".json"), json.dumps(report, indent=2) + "\n")
+    for task, row in chosen["zero_shot"].items():
+        print(f"  {task:12s} EPIC {row['epic']:.3f}  Pearson {row['pearson']:+.3f}  sweep Pearson "
+              f"{row['sweep_pearson']:+.3f}", flush=True)
+    print(f"  report: {json_path}", flush=True)
+    return report
+
+
+def _render_all(cfg: TinyTrainConfig, tasks: list[str], vocab: CaptionVocabulary, device: str) -> dict:
+    """Every task's frames and caption groups (:func:`saft_warp.tiny.data.render_task`)."""
+    data = {}
+    for i, task in enumerate(tasks):
+        t0 = time.time()
+        data[task] = render_task(task, cfg.images_per_task, cfg.variants, cfg.image_size, cfg.jitter, device, vocab,
+                                 cfg.seed + 1000 * i)
+        used = torch.bincount(data[task].groups, minlength=len(vocab.describer(task).group_names))
+        print(f"  {task}: {cfg.images_per_task} frames in {time.time() - t0:.1f} s, "
+              f"{int((used > 0).sum())}/{used.numel()} caption groups used", flush=True)
+    return data
+
+
+def _train_loop(cfg: TinyTrainConfig, model, model_cfg: TinyConfig, vocab: CaptionVocabulary, data: dict,
+                device: str, figures) -> tuple[list[tuple[Path, dict]], list]:
+    """Contrastive training to the step or time budget, writing snapshots on the way and the final weights to
+    ``cfg.out``; returns (weights file, training figures) of each, and the loss curve."""
+    tasks = list(data)
+    tokens = tokenizer(model_cfg)(vocab.captions).to(device)
+    optimizer = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
+    loss_fn = open_clip.ClipLoss()
+    mean = torch.tensor(model.visual.preprocess_cfg["mean"], device=device)
+    std = torch.tensor(model.visual.preprocess_cfg["std"], device=device)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(cfg.seed)
+    per_task = cfg.batch // len(tasks)
+    cuda = torch.device(device).type == "cuda"
+    budget = cfg.minutes * 60.0
+    bar = tqdm(total=cfg.steps if cfg.steps else int(budget), disable=cfg.quiet, unit="step" if cfg.steps else "s",
+               dynamic_ncols=True)
+    out = Path(cfg.out)
+    pending = cfg.snapshot_fractions()
+    candidates: list[tuple[Path, dict]] = []
+    step, losses, t_train, loss_value = 0, [], time.time(), math.nan
     while True:
         elapsed = time.time() - t_train
         progress = max(step / cfg.steps if cfg.steps else 0.0, elapsed / budget)
@@ -215,10 +249,9 @@ def train(cfg: TinyTrainConfig) -> dict:
             break
         if pending and progress >= pending[0]:
             fraction = pending.pop(0)
-            info = figures(step, elapsed, float(loss.detach()) if step else math.nan) | {"snapshot_of_budget": fraction}
-            path = save_weights(model, model_cfg, out.with_name(f"{out.stem}-{round(100 * fraction)}pct{out.suffix}"),
-                                info)
-            candidates.append((path, info))
+            info = figures(step, elapsed, loss_value) | {"snapshot_of_budget": fraction}
+            name = out.with_name(f"{out.stem}-{round(100 * fraction)}pct{out.suffix}")
+            candidates.append((save_weights(model, model_cfg, name, info), info))
         for group in optimizer.param_groups:
             group["lr"] = cfg.lr * _lr_factor(progress, cfg.warmup)
         frames, captions = [], []
@@ -240,56 +273,30 @@ def train(cfg: TinyTrainConfig) -> dict:
         with torch.no_grad():
             model.logit_scale.clamp_(0.0, math.log(100.0))  # open_clip's cap on the temperature
         step += 1
+        loss_value = float(loss.detach())
         if step % 10 == 0 or step == 1:
-            losses.append((step, round(float(loss.detach()), 4)))
+            losses.append((step, round(loss_value, 4)))
             bar.set_postfix(loss=f"{losses[-1][1]:.3f}", lr=f"{optimizer.param_groups[0]['lr']:.1e}")
-        if cfg.steps:
-            bar.update(1)
-        else:
-            bar.n = min(int(time.time() - t_train), int(budget))
-            bar.refresh()
+        bar.n = step if cfg.steps else min(int(time.time() - t_train), int(budget))
+        bar.refresh()
     bar.close()
     train_s = time.time() - t_train
-    final_loss = float(loss.detach())
-
-    info = figures(step, train_s, final_loss)
-    out = save_weights(model, model_cfg, out, info)
-    candidates.append((out, info))
-    print(f"  {step} steps in {train_s:.0f} s (loss {final_loss:.3f}); weights: {out} "
+    info = figures(step, train_s, loss_value)
+    candidates.append((save_weights(model, model_cfg, out, info), info))
+    print(f"  {step} steps in {train_s:.0f} s (loss {loss_value:.3f}); weights: {out} "
           f"({out.stat().st_size / 1e6:.1f} MB)", flush=True)
+    return candidates, losses
 
-    scored = []
-    for path, figs in candidates:
-        evaluation = evaluate(path, tasks, device, cfg.eval_states, cfg.sweep_states, cfg.seed, cfg.eval_horizon)
-        in_aim = sum(AIM[0] <= row["epic"] <= AIM[1] for row in evaluation.values())
-        scored.append({"weights": str(path), "steps": figs["steps"], "train_seconds": figs["train_seconds"],
-                       "tasks_in_aim": in_aim, "zero_shot": evaluation, "training": figs})
-        if len(candidates) > 1:
-            print(f"  after {figs['steps']} steps: EPIC " + ", ".join(f"{t} {r['epic']:.3f}" for t, r in
-                                                                       evaluation.items()), flush=True)
-    chosen = scored[-1]
-    if cfg.keep == "aim":
-        chosen = max(reversed(scored), key=lambda c: aim_score(c["zero_shot"]))  # max keeps the first: the later
-        if chosen is not scored[-1]:
-            tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-            shutil.copyfile(chosen["weights"], tmp)
-            os.replace(tmp, out)
-            print(f"  kept the snapshot after {chosen['steps']} steps ({chosen['tasks_in_aim']} of {len(tasks)} "
-                  f"tasks within EPIC {AIM[0]}-{AIM[1]}) as {out}", flush=True)
-    info, evaluation = chosen["training"], chosen["zero_shot"]
-    report = {"weights": str(out), "config": dataclasses.asdict(model_cfg), "training": info,
-              "loss_curve": losses, "zero_shot": evaluation, "total_seconds": round(time.time() - started, 1),
-              "kept": cfg.keep, "aim": list(AIM),
-              "candidates": [{k: v for k, v in c.items() if k != "training"} for c in scored]}
-    json_path = out.with_suffix(".json")
-    tmp = json_path.with_name(f".{json_path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, json_path)
-    for task, row in evaluation.items():
-        print(f"  {task:12s} EPIC {row['epic']:.3f}  Pearson {row['pearson']:+.3f}  sweep Pearson "
-              f"{row['sweep_pearson']:+.3f}", flush=True)
-    print(f"  report: {json_path}", flush=True)
-    return report
+
+def _score(path: Path, figs: dict, cfg: TinyTrainConfig, tasks: list[str], device: str, several: bool) -> dict:
+    """A weights file's zero-shot figures and how many tasks they put within :data:`AIM`."""
+    evaluation = evaluate(path, tasks, device, cfg.eval_states, cfg.sweep_states, cfg.seed, cfg.eval_horizon)
+    in_aim = sum(AIM[0] <= row["epic"] <= AIM[1] for row in evaluation.values())
+    if several:
+        print(f"  after {figs['steps']} steps: EPIC " + ", ".join(f"{t} {r['epic']:.3f}" for t, r in
+                                                                   evaluation.items()), flush=True)
+    return {"weights": str(path), "steps": figs["steps"], "train_seconds": figs["train_seconds"],
+            "tasks_in_aim": in_aim, "zero_shot": evaluation, "training": figs}
 
 
 def _patch_for(image_size: int) -> int:

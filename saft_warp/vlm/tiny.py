@@ -15,7 +15,6 @@ data, training and zero-shot EPIC distance per task.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 import saft_warp.assets
+from saft_warp.files import file_digest
 from saft_warp.settings import setting
 from saft_warp.vlm.openclip import WeightsNotFoundError, finish, seeded
 
@@ -169,14 +169,6 @@ def read_weights(path: str | os.PathLike) -> tuple[TinyConfig, dict[str, torch.T
     return cfg, state, info
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:12]
-
-
 def load_tiny(checkpoint: str | os.PathLike | None = None, pretrained: str | None = None):
     """The ``saft-tiny`` :class:`~saft_warp.vlm.backbones.Backbone` from ``checkpoint`` (default: the shipped
     weights), in float32 on the CPU, frozen. Its name carries a hash of the file, so adapters saved on one
@@ -198,4 +190,4 @@ def load_tiny(checkpoint: str | os.PathLike | None = None, pretrained: str | Non
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise ValueError(f"{path}: the weights do not match their own saft-tiny config: {e}") from e
-    return finish(model, tokenizer(cfg), f"{SAFT_TINY}@{_digest(path)}", SAFT_TINY, str(path))
+    return finish(model, tokenizer(cfg), f"{SAFT_TINY}@{file_digest(path, 12)}", SAFT_TINY, str(path))
