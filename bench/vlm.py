@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from saft_warp import devices
-from saft_warp.saft import CalSample, RlrSample, SaftConfig, SaftUpdater
+from saft_warp.saft import METHODS, CalSample, RlrSample, SaftConfig, SaftUpdater
 from saft_warp.vlm import FastPathConfig, LoraSettings, RewardModel, WeightsNotFoundError, load_backbone
 import peft
 
@@ -320,7 +320,7 @@ def time_peft_update(run: Run, xt: torch.Tensor, settings: LoraSettings) -> None
 def time_reward_train_update(run: Run, label: str, fast: FastPathConfig, xt: torch.Tensor) -> None:
     """One update through the reward model's ``reward_train`` and its own optimiser."""
     rm = run.build(fast=fast)
-    opt = rm.optimizer()
+    opt = rm.new_optimizer()
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -379,7 +379,7 @@ def saft_sample(run: Run, spec: dict) -> tuple[SaftConfig, CalSample | RlrSample
 def time_saft_update(run: Run, rm: RewardModel, task: str, spec: dict) -> None:
     """One ``SaftUpdater.update`` of the task after a warm-up one, and the estimate for every frame of a rollout."""
     cfg, sample, full_images = saft_sample(run, spec)
-    updater = SaftUpdater(rm, spec["method"], cfg)
+    updater = SaftUpdater(rm, METHODS[spec["method"]].losses, cfg)
     stats = updater.update(sample)  # warm-up: kernel compiles, buffers, cuBLAS workspaces
     reset_peak(run.device)
     seconds = run.clock(lambda: updater.update(sample), 1, warmup=0)

@@ -1,6 +1,6 @@
 """Device names on the command line: checking them, resolving ``auto``, and naming the machine in reports.
 
-Every entry point (train, eval, experiments, train_tiny, bench) takes ``--device cuda[:N] | cpu | auto``; this is
+Every entry point (train, render, eval, experiments, tiny, bench) takes ``--device cuda[:N] | cpu | auto``; this is
 the one place that says what those mean, so a typo is the same clear message everywhere.
 """
 

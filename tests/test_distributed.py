@@ -146,7 +146,7 @@ WORLDS, STEPS = 64, 12
 def zero_action_rollout(num_envs: int) -> tuple[float, torch.Tensor]:
     """Mean ground-truth reward per world-step (through the run's statistics) and each world's return, under
     the zero-action policy, from the Trainer the command line would build."""
-    cfg = TrainConfig(task="cartpole", method="gt", num_envs=num_envs, rollout_steps=STEPS, device="cpu",
+    cfg = TrainConfig(task="cartpole", method="gt", num_envs=num_envs, rollout_steps=STEPS, device="cpu", reward_scale=1.0,
                             hidden="8", quiet=True, distributed=distributed.is_active(),
                             log_dir=os.environ["STATS_DIR"], run_name="stats", overwrite=True)
     trainer = Trainer(cfg)

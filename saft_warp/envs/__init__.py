@@ -42,6 +42,12 @@ def task_config(task: str, **overrides: Any) -> Any:
     return replace_config(cfg_type(), overrides, task)
 
 
+def success_keys(task: str) -> tuple[str, ...]:
+    """The names of the task's success metrics (``env.read_success()``), without building the env."""
+    module, env_class, _ = _lookup(task)
+    return getattr(importlib.import_module(module), env_class).success_keys
+
+
 def make(task: str, num_envs: int, device: str = "auto", seed: int = 0,
          image_size: tuple[int, int] = (224, 224), normalization: tuple[Any, Any] | None = None,
          **overrides: Any) -> WarpVecEnv:
@@ -61,4 +67,4 @@ def _lookup(task: Any) -> tuple[str, str, str]:
     return _TASKS[task]
 
 
-__all__ = ["MAX_SEED", "WarpVecEnv", "make", "register", "task_config", "tasks"]
+__all__ = ["MAX_SEED", "WarpVecEnv", "make", "register", "success_keys", "task_config", "tasks"]

@@ -20,10 +20,21 @@ import torch
 import warp as wp
 
 from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
-from saft_warp.envs.task import TaskConfig
+from saft_warp.envs.task import PpoSettings, TaskConfig
 from saft_warp.kernels import cartpole as kernels
 from saft_warp.render import Camera
 from saft_warp.settings import setting
+
+
+#: The tuned PPO: Isaac Lab's rsl-rl cartpole agent (CartpolePPORunnerCfg) where it differs from the paper's
+#: Table S3, and the reward scaled to unit size. Why each differs:
+#: - gamma 0.99 (paper 0.998): -omega^2 is a dense per-step cost; a 100-step horizon suffices and lowers the
+#:   variance of the returns.
+#: - 5 epochs x 4 mini-batches (paper 1 x 1): one gradient step per rollout of 64 x 32 steps learns too slowly.
+#: - entropy 0.005 (paper 0): Isaac Lab's, keeps exploring while the pole is caught.
+#: - reward x 0.01: -omega^2 runs -10..-200 per step; unscaled, the value loss dwarfs the policy loss.
+#: - MLP 32x32 (paper 256x3): Isaac Lab's size for a 4-d state.
+TUNED_PPO = PpoSettings(hidden=(32, 32), epochs=5, minibatches=4, gamma=0.99, entropy_coef=0.005, reward_scale=0.01)
 
 
 @dataclass
@@ -77,6 +88,9 @@ class CartPoleConfig(TaskConfig):
     ambient: float = setting(0.35, "ambient light fraction")
 
     # --- the method (paper tables S3/S4) ---
+    success_metric: str = setting("upright_fraction", "solved: the pole within upright_angle_deg of upright for 95 % of steps")
+    success_target: float = setting(0.95, "the success metric's target")
+    ppo: PpoSettings = setting(TUNED_PPO, "the tuned PPO preset (module TUNED_PPO: Isaac Lab's cartpole agent, reward scaled to unit size)")
     goal_prompt: str = setting("pole vertically upright on top of the cart", "VLM goal prompt")
     baseline_prompt: str = setting("pole and cart", "VLM baseline prompt")
     positives: tuple[str, ...] = setting(("hflip",), "CAL positive augmentations (saft_warp.augment plan)")

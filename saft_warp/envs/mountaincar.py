@@ -18,13 +18,24 @@ import torch
 import warp as wp
 
 from saft_warp.envs.base import Mode, WarpVecEnv
-from saft_warp.envs.task import TaskConfig
+from saft_warp.envs.task import PpoSettings, TaskConfig
 from saft_warp.kernels import mountaincar as kernels
 from saft_warp.render import Camera, Prop
 from saft_warp.settings import setting
 
 # The car moves in the plane y = 0; the flag and the hill lie behind it at y = hill_depth / 2 and hill_depth.
 CAR_PLANE_Y = 0.0
+
+
+#: The tuned PPO, from RL-Baselines3-Zoo's MountainCarContinuous-v0 PPO (normalised observations, long
+#: horizon) where it differs from the paper's Table S3 (the Stable-Baselines3 column). Why each differs:
+#: - observation normalisation on (paper off): x in [-1.2, 0.6] and v within +-0.07; unnormalised, the policy
+#:   cannot act on the velocity, and energy pumping (a = sign v) is what reaches the flag.
+#: - gamma 0.999 (paper 0.99; RL-zoo 0.9999): reaching the flag pays off only after a ~100-step swing.
+#: - entropy 0.005 (paper 0; RL-zoo 0.00429): keeps the policy exploring until a swing reaches the flag.
+TUNED_PPO = PpoSettings(hidden=(64, 64), activation="tanh", epochs=10, minibatches=32, lr=3e-4, schedule="fixed",
+                        gamma=0.999, lam=0.95, entropy_coef=0.005, value_coef=0.5, max_grad_norm=0.5,
+                        obs_normalization=True)
 
 
 @dataclass
@@ -74,6 +85,10 @@ class MountainCarConfig(TaskConfig):
     ambient: float = setting(0.45, "ambient light fraction")
 
     # --- the method (paper tables S3/S4) ---
+    success_metric: str = setting("flag_fraction", "solved: 90 % of episodes reach the flag")
+    success_target: float = setting(0.9, "the success metric's target")
+    ppo: PpoSettings = setting(TUNED_PPO, "the tuned PPO preset (module TUNED_PPO: RL-zoo's MountainCarContinuous PPO, normalised observations)")
+    paper_ppo_column: str = setting("sb3", "the paper trained MountainCar with Stable-Baselines3 (Table S3)")
     goal_prompt: str = setting("a car at the peak of the mountain, next to the yellow flag", "VLM goal prompt")
     baseline_prompt: str = setting("a car in the mountain", "VLM baseline prompt")
     positives: tuple[str, ...] = setting((), "CAL positive augmentations: none (the paper uses RLR here)")

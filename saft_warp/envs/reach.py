@@ -40,7 +40,7 @@ import warp as wp
 
 import saft_warp.assets
 from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
-from saft_warp.envs.task import TaskConfig
+from saft_warp.envs.task import PpoSettings, TaskConfig
 from saft_warp.kernels import reach as kernels
 from saft_warp.render import Camera, Prop
 from saft_warp.settings import setting
@@ -57,6 +57,13 @@ DISTANCE_BINS = 2000
 #: The physics solvers ReachConfig.solver selects, and their solver steps per 1/60 s physics step.
 SOLVERS = ("mujoco", "featherstone")
 DEFAULT_SUBSTEPS = {"mujoco": 1, "featherstone": 8}
+
+
+#: The tuned PPO: Isaac Lab's rsl-rl Franka Reach agent (FrankaReachPPORunnerCfg) where it differs from the
+#: paper's Table S3. Why each differs:
+#: - MLP 64x64 (paper 256x3), 8 epochs x 4 mini-batches (paper 1 x 1), gamma 0.99 (paper 0.998), entropy 0.01
+#:   (paper 0): Isaac Lab's settings, which learn its Reach within a few hundred iterations.
+TUNED_PPO = PpoSettings(hidden=(64, 64), epochs=8, minibatches=4, gamma=0.99, entropy_coef=0.01)
 
 
 @dataclass
@@ -203,6 +210,10 @@ class ReachConfig(TaskConfig):
     ambient: float = setting(0.35, "ambient light fraction")
 
     # --- the method (paper tables S3/S4) ---
+    success_metric: str = setting("median_distance", "solved: median end-effector-to-goal distance (xy) of 5 cm or less")
+    success_target: float = setting(0.05, "the success metric's target")
+    success_above: bool = setting(False, "a distance: solved at or below the target")
+    ppo: PpoSettings = setting(TUNED_PPO, "the tuned PPO preset (module TUNED_PPO: Isaac Lab's Franka Reach agent)")
     goal_prompt: str = setting("the red and blue object are in the same place", "VLM goal prompt")
     baseline_prompt: str = setting("a red and a blue object", "VLM baseline prompt")
     positives: tuple[str, ...] = setting(

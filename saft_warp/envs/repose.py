@@ -58,7 +58,7 @@ import warp as wp
 
 import saft_warp.assets
 from saft_warp.envs.base import Mode, SuccessSums, WarpVecEnv
-from saft_warp.envs.task import TaskConfig
+from saft_warp.envs.task import PpoSettings, TaskConfig
 from saft_warp.kernels import repose as kernels
 from saft_warp.render import Camera, Renderer, RenderSettings
 from saft_warp.settings import setting
@@ -79,6 +79,15 @@ FACE_UP_ROTATIONS = (
     (-math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)),  # -y up: -90 deg about x
 )
 UP = (0.0, 0.0, 1.0)
+
+
+#: The tuned PPO: Isaac Lab's rsl-rl Allegro repose agent (AllegroCubePPORunnerCfg) where it differs from the
+#: paper's Table S3. Why each differs:
+#: - MLP 512x256x128 (paper 256x3), 5 epochs x 4 mini-batches (paper 1 x 1), entropy 0.002 (paper 0) and
+#:   empirical observation normalisation (paper off): Isaac Lab's, for a 72-d observation of mixed scales.
+#: - reward x 0.1: 1 / (dtheta + 0.1) runs 0.3..10 per step.
+TUNED_PPO = PpoSettings(hidden=(512, 256, 128), epochs=5, minibatches=4, gamma=0.998, entropy_coef=0.002,
+                        obs_normalization=True, reward_scale=0.1)
 
 
 @dataclass
@@ -150,6 +159,9 @@ class ReposeConfig(TaskConfig):
     ambient: float = setting(0.35, "ambient light fraction")
 
     # --- the method (paper tables S3/S4) ---
+    success_metric: str = setting("pink_up_fraction", "solved: the pink face within success_angle of up for 60 % of steps")
+    success_target: float = setting(0.6, "the success metric's target")
+    ppo: PpoSettings = setting(TUNED_PPO, "the tuned PPO preset (module TUNED_PPO: Isaac Lab's Allegro repose agent)")
     goal_prompt: str = setting("only the pink side of the cube is visible", "VLM goal prompt")
     baseline_prompt: str = setting("a cube with colors", "VLM baseline prompt")
     positives: tuple[str, ...] = setting(

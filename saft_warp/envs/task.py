@@ -99,6 +99,9 @@ class TaskConfig:
     paper_ppo_column: str = setting("rsl_rl", "which column of the paper's Table S3 trained the task: 'rsl_rl' or "
                                               "'sb3'")
     ppo: PpoSettings = setting(PAPER_RSL_RL, "the tuned PPO preset: what learns the task from the ground truth")
+    success_metric: str = setting("", "the headline success metric (one of the env's success_keys)")
+    success_target: float = setting(0.0, "the value of success_metric that counts as solved")
+    success_above: bool = setting(True, "solved at or above success_target (False: at or below)")
 
     # --- running ---
     validate_actions: bool = setting(True, "check actions for NaN/inf every step (one host sync)")
@@ -106,6 +109,10 @@ class TaskConfig:
     log_metrics: bool = setting(True, "put per-step means (gt reward, the success metrics) in extras['log']")
     render_depth_and_ids: bool = setting(False, "renders also write .depth and .shape_ids (else they stay inf and "
                                                 "-1; the VLM needs only .pixels)")
+
+    def solved(self, value: float) -> bool:
+        """Whether a value of the success metric meets the target."""
+        return value >= self.success_target if self.success_above else value <= self.success_target
 
     def __post_init__(self) -> None:
         if not isinstance(self.episode_length, int) or self.episode_length < 1:

@@ -274,6 +274,8 @@ SIZES: dict[str, RunSize] = {
             "repose": {"iterations": 20, "num_envs": 256},
         },
     ),
+    # Minutes on 2 CPU cores: the paper's worlds and rollouts, few iterations (experiments with a CPU plan).
+    "cpu": RunSize(iterations=40, seeds=(0, 1, 2), epic_states=256, gt_policy=GtPolicyConfig(iterations=60)),
     "full": RunSize(gt_policy=GtPolicyConfig()),
 }
 

@@ -19,6 +19,7 @@ import open_clip
 
 from saft_warp import envs
 from saft_warp.eval import results
+from saft_warp.experiments import learning
 from saft_warp.saft.methods import METHODS
 from saft_warp.vlm import ALIASES, BACKBONES, DEFAULT_PRETRAINED
 from saft_warp.vlm.openclip import cached_weights_file
@@ -501,6 +502,7 @@ def _flags_backbones(p: argparse.ArgumentParser) -> None:
 
 
 EXPERIMENTS: dict[str, tuple[Callable[[Context], None], str, Callable | None]] = {
+    "gt": (learning.gt, "PPO on the ground truth: learning curves, success and time to target per task", None),
     "policy": (policy, "learning curves of gt, base, gbr and SAFT over seeds", None),
     "epic": (epic, "EPIC distance before and after SAFT (the paper's protocol)", None),
     "labels": (labels, "preference queries PbRL needs to match SAFT (comparisons saved)", _flags_labels),

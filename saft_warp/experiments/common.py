@@ -17,7 +17,7 @@ from saft_warp.eval import results, runs, sets
 from saft_warp.rl.config import resolve
 from saft_warp.saft.methods import method, saft_method_of
 
-SIZE_NAMES = ("tiny", "quick", "full")
+SIZE_NAMES = ("tiny", "cpu", "quick", "full")
 #: The folder of the committed results; experiments write there only when asked (--out-dir results).
 COMMITTED_RESULTS = "results"
 
@@ -54,6 +54,8 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="the one-GPU size (minutes; same table and figure)")
     p.add_argument("--tiny", action="store_true", help="tiny-random model, a handful of worlds, a few iterations: "
                                                       "seconds per run on the CPU (smoke test; overrides --quick)")
+    p.add_argument("--cpu", action="store_true", help="the CPU size where an experiment has one (gt: CartPole and "
+                                                     "MountainCar in under 10 minutes on 2 cores)")
     p.add_argument("--device", default="auto", help="cuda:0, cpu or auto")
     p.add_argument("--out-dir", default=None, help="results go to OUT_DIR/NAME/ (default: runs/experiments, a "
                                                   f"scratch folder; '{COMMITTED_RESULTS}' for the committed results)")
@@ -102,7 +104,7 @@ class Context:
     def __init__(self, name: str, args: argparse.Namespace) -> None:
         self.name = name
         self.args = args
-        self.size_name = "tiny" if args.tiny else "quick" if args.quick else "full"
+        self.size_name = "tiny" if args.tiny else "cpu" if args.cpu else "quick" if args.quick else "full"
         self.device = devices.resolve(args.device)
         self.out_dir = Path(args.out_dir) / name
         self.runs_dir = self.out_dir / "runs"
@@ -139,14 +141,14 @@ class Context:
             return list(range(paper_seeds))
         return list(runs.size_named(self.size_name).seeds)
 
-    def tasks(self, tiny: list[str], quick: list[str], full: list[str]) -> list[str]:
+    def tasks(self, tiny: list[str], quick: list[str], full: list[str], cpu: list[str] | None = None) -> list[str]:
         """--tasks, else the size's default list (tasks not registered yet are left out of the default)."""
         if self.args.tasks is not None:
             unknown = [t for t in self.args.tasks if t not in envs.tasks()]
             if unknown:
                 raise ValueError(f"unknown or unavailable task(s) {unknown}; available: {list(envs.tasks())}")
             return list(self.args.tasks)
-        chosen = {"tiny": tiny, "quick": quick, "full": full}[self.size_name]
+        chosen = {"tiny": tiny, "quick": quick, "full": full, "cpu": cpu or quick}[self.size_name]
         for task in chosen:
             if task not in envs.tasks() and task not in self.tasks_left_out:
                 print(f"  task {task} is not available (not registered in saft_warp.envs): left out", flush=True)
@@ -251,13 +253,24 @@ class Context:
 # ----------------------------------------------------------------------------------------------------------------
 # Numbers from runs
 # ----------------------------------------------------------------------------------------------------------------
-CURVE_KEYS = ("iteration", "env_steps", "gt_reward", "gt_return", "vlm_reward", "epic", "queries", "aux_loss")
+CURVE_KEYS = ("iteration", "env_steps", "gt_reward", "gt_return", "vlm_reward", "epic", "queries", "aux_loss",
+              "env_steps_per_s")
 
 
 def curve(result: runs.RunResult) -> dict[str, list[float]]:
-    """The run's per-iteration figures (progress.csv columns that exist)."""
+    """The run's per-iteration figures (progress.csv columns that exist, the task's success metrics among them),
+    and ``wall_s``, the training wall-clock up to the end of each iteration."""
     rows = result.rows
-    return {k: [r.get(k, math.nan) for r in rows] for k in CURVE_KEYS if rows and k in rows[0]}
+    if not rows:
+        return {}
+    keys = [*CURVE_KEYS, *envs.success_keys(result.config["task"])]
+    out = {k: [r.get(k, math.nan) for r in rows] for k in keys if k in rows[0]}
+    wall, total = [], 0.0
+    for r in rows:
+        total += r.get("iteration_s", math.nan)
+        wall.append(total)
+    out["wall_s"] = wall
+    return out
 
 
 def tail_mean(values: list[float], fraction: float = 0.1) -> float:

@@ -137,6 +137,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
             setattr(cfg, name, getattr(preset, field_name))
     if cfg.hidden is None:
         cfg.hidden = ",".join(str(h) for h in preset.hidden)
+    # A mini-batch needs a sample at least (a preset sized for thousands of worlds, run on a handful).
+    cfg.ppo_minibatches = min(cfg.ppo_minibatches, cfg.num_envs * cfg.rollout_steps)
     if m.uses_rlr and cfg.rlr_window > cfg.rollout_steps:
         raise ValueError(f"the RLR window ({cfg.rlr_window} steps) is longer than the rollout ({cfg.rollout_steps} "
                          "steps)")

@@ -1,0 +1,146 @@
+"""The ``gt`` experiment: does PPO learn each task from the ground truth? Learning curves of every task at its
+world counts, over seeds, with the tuned PPO preset (the default of every method) and, on one seed, the paper's
+Table S3 preset; the success metric and the ground-truth reward against env-steps and wall-clock, and a table of
+the final success, the time to the task's target and the env-steps/s.
+
+    python -m saft_warp.experiments gt --quick --out-dir results      # one GPU (results/gt/)
+    python -m saft_warp.experiments gt --cpu --out-dir results        # CartPole and MountainCar, 2 CPU cores
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from saft_warp import envs
+from saft_warp.eval import results
+from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, run_record, tail_mean
+
+#: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
+PLANS: dict[str, dict[str, list[tuple[int, int]]]] = {
+    "tiny": {"cartpole": [(4, 3)], "mountaincar": [(4, 3)]},
+    # 2 CPU cores, under 10 minutes: the tasks with a cheap simulation, at their paper world counts.
+    "cpu": {"cartpole": [(64, 250)], "mountaincar": [(9, 30)]},
+    # One GPU: the paper's world counts and 1024.
+    "quick": {"cartpole": [(64, 250), (1024, 120)], "mountaincar": [(9, 30), (1024, 20)],
+              "reach": [(1024, 400)], "repose": [(1024, 300)]},
+    "full": {"cartpole": [(64, 500), (1024, 300)], "mountaincar": [(9, 60), (1024, 60)],
+             "reach": [(64, 1500), (1024, 1000)], "repose": [(1024, 5000)]},
+}
+#: MountainCar's quick runs at 1024 worlds: shorter rollouts (1000 steps of 1024 worlds is a million per update).
+ROLLOUT_OVERRIDES = {("mountaincar", 1024): 200}
+
+
+@dataclass
+class Cell:
+    """One row of the table: a task at a world count with a preset, over seeds."""
+
+    task: str
+    num_envs: int
+    preset: str
+    members: list
+
+
+def _plan(ctx: Context, tasks: list[str], seeds: list[int]) -> list[tuple[RunSpec, Cell]]:
+    size = ctx.size_name
+    out, cells = [], {}
+    for task in tasks:
+        for k, (num_envs, iterations) in enumerate(PLANS[size].get(task) or PLANS["quick"][task]):
+            for preset in ("tuned", "paper") if k == 0 else ("tuned",):
+                for seed in seeds if preset == "tuned" else seeds[:1]:
+                    fields = {"ppo": preset, "num_envs": ctx.args.num_envs or num_envs,
+                              "iterations": ctx.args.iterations or iterations, "epic_interval": 0}
+                    rollout = ROLLOUT_OVERRIDES.get((task, num_envs))
+                    if rollout and not ctx.args.rollout_steps:
+                        fields["rollout_steps"] = rollout
+                    spec = RunSpec(task, "gt", seed, tag=f"{preset}_n{fields['num_envs']}", fields=fields)
+                    key = (task, fields["num_envs"], preset)
+                    cell = cells.setdefault(key, Cell(task, fields["num_envs"], preset, []))
+                    out.append((spec, cell))
+    return out
+
+
+def time_to_target(task_cfg: Any, c: dict) -> tuple[float, float]:
+    """(wall-clock seconds, env-steps) at the end of the first iteration whose success metric meets the target;
+    NaN when none does."""
+    for value, wall, steps in zip(c.get(task_cfg.success_metric, []), c["wall_s"], c["env_steps"]):
+        if math.isfinite(value) and task_cfg.solved(value):
+            return wall, steps
+    return math.nan, math.nan
+
+
+def _cell_row(cell: Cell) -> tuple[list, dict]:
+    task_cfg = envs.task_config(cell.task)
+    metric = task_cfg.success_metric
+    finals, walls, steps, speeds, rewards = [], [], [], [], []
+    for _, result in cell.members:
+        c = curve(result)
+        finals.append(tail_mean(c.get(metric, [])))
+        wall, step = time_to_target(task_cfg, c)
+        walls.append(wall)
+        steps.append(step)
+        speeds.append(tail_mean(c["env_steps_per_s"], 0.5))
+        rewards.append(tail_mean(c["gt_reward"]))
+    met = [math.isfinite(f) and task_cfg.solved(f) for f in finals]
+    reached = all(math.isfinite(w) for w in walls)
+    row = [cell.task, cell.preset, cell.num_envs, f"{metric} {'>=' if task_cfg.success_above else '<='} "
+           f"{task_cfg.success_target:g}", pm(finals, 3), f"{sum(met)}/{len(met)}",
+           pm(walls, 3) if reached else f"not reached by {len(walls) - sum(map(math.isfinite, walls))} seed(s)",
+           pm(steps, 3) if reached else "-", pm(speeds, 3), pm(rewards, 3), len(cell.members)]
+    summary = {"task": cell.task, "preset": cell.preset, "num_envs": cell.num_envs, "metric": metric,
+               "target": task_cfg.success_target, "target_above": task_cfg.success_above,
+               "final_success": finals, "final_success_mean_std": mean_std(finals), "seeds_meeting_target": sum(met),
+               "time_to_target_s": walls, "env_steps_to_target": steps, "env_steps_per_s": speeds,
+               "final_gt_reward": rewards}
+    return row, summary
+
+
+def _figure(cells: list[Cell]) -> Any:
+    """Per task: success metric against env-steps and against wall-clock, ground-truth reward against env-steps."""
+    plt = results.pyplot()
+    tasks = list(dict.fromkeys(c.task for c in cells))
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(15, 3.6 * len(tasks)), squeeze=False, constrained_layout=True)
+    for row, task in zip(axes, tasks):
+        metric = envs.task_config(task).success_metric
+        for cell in (c for c in cells if c.task == task):
+            curves = [curve(r) for _, r in cell.members if r.rows]
+            label = f"{cell.preset}, {cell.num_envs} worlds"
+            for ax, (x_key, y_key) in zip(row, (("env_steps", metric), ("wall_s", metric), ("env_steps", "gt_reward"))):
+                n = min(len(c[x_key]) for c in curves)
+                stats = [mean_std([c[y_key][i] for c in curves]) for i in range(n)]
+                m = [s[0] for s in stats]
+                sd = [s[1] if math.isfinite(s[1]) else 0.0 for s in stats]
+                x = curves[0][x_key][:n]
+                (line,) = ax.plot(x, m, label=label)
+                ax.fill_between(x, [a - b for a, b in zip(m, sd)], [a + b for a, b in zip(m, sd)], alpha=0.2,
+                                color=line.get_color())
+                ax.set_xlabel({"env_steps": "environment steps", "wall_s": "wall-clock [s]"}[x_key])
+                ax.set_ylabel(y_key)
+                ax.set_title(task)
+                ax.grid(alpha=0.3)
+        row[0].legend(fontsize=8)
+    fig.suptitle("PPO on the ground truth: mean and one standard deviation over seeds")
+    return fig
+
+
+def gt(ctx: Context) -> None:
+    """Learning curves on the ground truth for every task (issue: policies that learn)."""
+    size = ctx.size_name
+    tasks = ctx.tasks(list(PLANS["tiny"]), list(PLANS["quick"]), list(PLANS["full"]), list(PLANS["cpu"]))
+    seeds = ctx.seeds(3)
+    plan = _plan(ctx, tasks, seeds)
+    done = ctx.train_all([spec for spec, _ in plan])
+    cells: list[Cell] = []
+    records = []
+    for (spec, cell), result in zip(plan, done):
+        cell.members.append((spec, result))
+        if cell not in cells:
+            cells.append(cell)
+        records.append(run_record(spec, result))
+    header = ["task", "PPO", "worlds", "target", "final success (last 10 %)", "seeds at target",
+              "time to target [s]", "env-steps to target", "env-steps/s", "final gt reward / step", "seeds"]
+    rows, summaries = zip(*(_cell_row(c) for c in cells))
+    table = results.markdown_table(header, list(rows))
+    ctx.write({"tasks": tasks, "size": size, "runs": records, "cells": list(summaries),
+               "table": {"header": header, "rows": list(rows)}}, _figure(cells), table, seeds)
