@@ -11,6 +11,7 @@ import contextlib
 import io
 from typing import Any
 
+import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.runners import OnPolicyRunner
 
@@ -18,12 +19,24 @@ from saft_warp import distributed
 from saft_warp.envs.task import PpoSettings
 
 
+class NonFiniteRollout(RuntimeError):
+    """The rollout PPO was about to learn from holds NaN or inf (the update is not taken)."""
+
+
 class RecordingPPO(PPO):
-    """rsl-rl's PPO, unchanged, keeping the loss figures of its last update for saft-warp's own logs."""
+    """rsl-rl's PPO, unchanged, keeping the loss figures of its last update for saft-warp's own logs, and refusing
+    to update from a rollout whose rewards, values or observations are not finite (one host read per update): a
+    NaN would otherwise spread into the policy and surface later as a distribution error deep in rsl-rl."""
 
     last_losses: dict[str, float] = {}
 
     def update(self) -> dict[str, float]:
+        storage = self.storage
+        bad = [name for name, t in (("rewards", storage.rewards), ("value estimates", storage.values),
+                                    ("observations", storage.observations["policy"]))
+               if not bool(torch.isfinite(t).all())]
+        if bad:
+            raise NonFiniteRollout(f"non-finite {', '.join(bad)} in the rollout")
         self.last_losses = super().update()
         return self.last_losses
 

@@ -31,7 +31,7 @@ from saft_warp.rl import checkpoints, run_dir
 from saft_warp.rl.config import RESUME_MAY_CHANGE, TrainConfig, from_dict, ppo_settings, resolve
 from saft_warp.rl.evalset import RunEvalSet
 from saft_warp.rl.models import build_reward_model, default_vlm
-from saft_warp.rl.ppo import make_runner, runner_config
+from saft_warp.rl.ppo import NonFiniteRollout, make_runner, runner_config
 from saft_warp.rl.pretrain import PretrainPlan, Pretrainer
 from saft_warp.rl.reward_env import VLMRewardEnv
 from saft_warp.rl.video import write_video
@@ -394,7 +394,15 @@ class Trainer:
         # One rollout (the wrapper scores it and fills the sample) and one PPO update; distributed, rsl-rl
         # prints a line per learn() as it broadcasts the parameters: not needed once per iteration.
         with contextlib.redirect_stdout(io.StringIO()) if self.rank.world_size > 1 else contextlib.nullcontext():
-            self.runner.learn(1)
+            try:
+                self.runner.learn(1)
+            except NonFiniteRollout as err:
+                row = self.wrapped.stats.read()
+                counts = [f"{row[k]:.0f} non-finite {what}" for k, what in (
+                    ("nonfinite_rewards", "VLM rewards" if self.method.uses_vlm else "rewards"),
+                    ("nonfinite_observations", "observations")) if row[k]]
+                raise RunStopped(f"stopped at iteration {it}: {'; '.join(counts) or err}; "
+                                 f"{self._last_good_text()}") from None
         figures: dict[str, float] = {}
         if self.updater is not None:
             figures = {k: float(v) for k, v in self.updater.update(self.make_sample()).items()}
@@ -448,7 +456,8 @@ class Trainer:
         return int(asked.item())
 
     def watchdog(self, it: int, row: dict) -> None:
-        """Stop the run with one line when anything it computes is no longer finite (nothing bad is saved)."""
+        """Stop the run with one line when anything it computes is no longer finite (nothing bad is saved). The
+        rollout's rewards, values and observations are checked before PPO learns from them (RecordingPPO)."""
         problems = []
         if row["nonfinite_rewards"]:
             problems.append(f"{row['nonfinite_rewards']:.0f} non-finite {'VLM ' if self.method.uses_vlm else ''}rewards")
@@ -457,16 +466,16 @@ class Trainer:
         bad_losses = [k for k, v in self.runner.alg.last_losses.items() if not math.isfinite(float(v))]
         if bad_losses:
             problems.append(f"non-finite PPO {', '.join(bad_losses)} loss")
-        if not bool(torch.isfinite(self.runner.alg.storage.values).all()):
-            problems.append("non-finite value estimates")
         if self.reward_model is not None and not all(bool(torch.isfinite(p).all())
                                                      for p in self.reward_model.trainable_parameters()):
             problems.append("non-finite adapter weights")
         if math.isnan(row.get("aux_loss", 0.0)) and self.updater is not None:
             problems.append("a non-finite adapter loss")
         if problems:
-            good = f"last good checkpoint: {self.last_good}" if self.last_good else "no checkpoint was written"
-            raise RunStopped(f"stopped at iteration {it}: {'; '.join(problems)}; {good}")
+            raise RunStopped(f"stopped at iteration {it}: {'; '.join(problems)}; {self._last_good_text()}")
+
+    def _last_good_text(self) -> str:
+        return f"last good checkpoint: {self.last_good}" if self.last_good else "no checkpoint was written"
 
     def make_sample(self) -> Any:
         """The rollout's sample in the form the updater takes (views of the sampler's buffers)."""
