@@ -98,6 +98,7 @@ class CartPoleConfig(TaskConfig):
     rlr_window: int = setting(32, "RLR window of consecutive states")
     rollout_steps: int = setting(32, "PPO rollout steps per world")
     num_envs: int = setting(64, "worlds in the paper's runs")
+    epic_operating_point: float = setting(0.4306, "the operating point: the paper's EPIC before SAFT (Table 2)")
     pretrain_updates: int = setting(960, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (-60.0, 0.0), "(R_min, R_max) scaling the ground truth for pretraining: -omega^2 of a pole falling "

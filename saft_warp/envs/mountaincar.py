@@ -96,6 +96,7 @@ class MountainCarConfig(TaskConfig):
     rlr_window: int = setting(500, "RLR window of consecutive states")
     rollout_steps: int = setting(1000, "PPO rollout steps per world")
     num_envs: int = setting(9, "worlds in the paper's runs")
+    epic_operating_point: float = setting(0.3106, "the operating point: the paper's EPIC before SAFT (Table 2)")
     pretrain_updates: int = setting(100, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (-1.0, 0.9), "(R_min, R_max) of the ground truth for pretraining: x + 0.3 in [-0.9, 0.9], minus up to "

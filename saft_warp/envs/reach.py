@@ -223,6 +223,7 @@ class ReachConfig(TaskConfig):
     rlr_window: int | None = setting(None, "RLR window: not used for Reach")
     rollout_steps: int = setting(48, "PPO rollout steps per world")
     num_envs: int = setting(64, "worlds in the paper's runs")
+    epic_operating_point: float = setting(0.3443, "the operating point: the paper's EPIC before SAFT (Table 2)")
     pretrain_updates: int = setting(1296, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (-0.2, 0.1), "(R_min, R_max) of the ground truth for pretraining: 0.1 at the goal, about -0.2 at 1 m")

@@ -172,6 +172,7 @@ class ReposeConfig(TaskConfig):
     rlr_window: int | None = setting(None, "RLR window: not used for ReposeCube")
     rollout_steps: int = setting(24, "PPO rollout steps per world")
     num_envs: int = setting(1024, "worlds in the paper's runs")
+    epic_operating_point: float = setting(0.2963, "the operating point: the paper's EPIC before SAFT (Table 2)")
     pretrain_updates: int = setting(4320, "adapter updates pretraining to the operating point")
     reward_range: tuple[float, float] = setting(
         (1.0 / (math.pi + 0.1), 10.0), "(R_min, R_max) of the ground truth: pink down, pink up")

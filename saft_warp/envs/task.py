@@ -90,7 +90,9 @@ class TaskConfig:
     rlr_window: int | None = setting(None, "RLR window of consecutive states (None: the task does not use RLR)")
     rollout_steps: int = setting(32, "PPO rollout steps per world")
     num_envs: int = setting(64, "worlds in the paper's runs")
-    pretrain_updates: int = setting(0, "adapter updates pretraining to the operating point")
+    pretrain_updates: int = setting(0, "adapter updates pretraining to the operating point (the budget)")
+    epic_operating_point: float = setting(0.0, "pretraining stops once the held-out EPIC distance is at or below "
+                                               "this: the paper's EPIC before SAFT (Table 2); 0: the whole budget")
     reward_range: tuple[float, float] = setting((-1.0, 1.0), "(R_min, R_max) of the ground truth: the declared "
                                                              "range pretraining scales it with")
     epic_set: str = setting("rollouts", "what EPIC is measured on: 'rollouts' (half random policy, half a policy "

@@ -15,6 +15,7 @@ from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.envs.task import PPO_PRESETS, PpoSettings, paper_ppo
+from saft_warp.rl.models import adapter_lr, default_vlm
 from saft_warp.saft.methods import METHODS, method
 from saft_warp.settings import check_ranges, setting
 
@@ -43,7 +44,19 @@ class TrainConfig:
     pretrain_updates: int | None = setting(None, "adapter regression updates to the scaled ground truth before "
                                                  "training (the paper's operating point; default: the task's)", low=0)
     pretrain_batch: int = setting(32, "frames per pretraining update", low=1)
-    lr: float = setting(1e-6, "Adam learning rate of the LoRA adapters", low=0.0, low_open=True)
+    pretrain_until_epic: float | None = setting(None, "stop pretraining once the run's held-out EPIC distance is at or "
+                                                      "below this (the operating point; default: the task's, the "
+                                                      "paper's EPIC before SAFT; 0: use the whole budget)",
+                                                low=0.0, high=1.0)
+    pretrain_check_every: int = setting(20, "pretraining updates between EPIC checks", low=1)
+    pretrain_scaling: str = setting("empirical", "ground truth scaled to [-1, 1] by the min and max seen "
+                                                 "(empirical, the paper's) or by the task's declared range, clipped",
+                                    choices=("empirical", "declared"))
+    operating_point: str | None = setting(None, "start from the adapters of this checkpoint (or run folder's "
+                                                "checkpoint_0) instead of pretraining: every method of a seed "
+                                                "branches from one operating point")
+    lr: float | None = setting(None, "Adam learning rate of the LoRA adapters (default: the backbone's and task's, "
+                                     "saft_warp.rl.models.ADAPTER_LR)", low=0.0, low_open=True)
     beta: float = setting(0.5, "CAL weight of the positive spread against the negative spread", low=0.0, high=1.0)
     cal_samples: int = setting(64, "CAL anchor frames kept per rollout (each scored with its augmentations)", low=1)
     rlr_windows: int = setting(2, "worlds whose window of consecutive frames RLR uses per rollout", low=0)
@@ -96,6 +109,8 @@ def check(cfg: TrainConfig) -> None:
         raise ValueError(f"--log-dir {cfg.log_dir} is a file, not a folder")
     if cfg.vlm_checkpoint is not None and not Path(cfg.vlm_checkpoint).exists():
         raise ValueError(f"--vlm-checkpoint {cfg.vlm_checkpoint}: no such file or folder")
+    if cfg.operating_point is not None and not Path(cfg.operating_point).exists():
+        raise ValueError(f"--operating-point {cfg.operating_point}: no such checkpoint file or run folder")
     if cfg.resume is not None and not Path(cfg.resume).exists():
         raise ValueError(f"--resume {cfg.resume}: no such checkpoint file or run folder")
     if cfg.run_name is not None and (not cfg.run_name or "/" in cfg.run_name or cfg.run_name in (".", "..")):
@@ -129,6 +144,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         cfg.rlr_window = task_cfg.rlr_window or cfg.rollout_steps
     if cfg.alpha is None:
         cfg.alpha = m.alpha
+    if cfg.pretrain_until_epic is None:
+        cfg.pretrain_until_epic = task_cfg.epic_operating_point
+    if cfg.lr is None:
+        cfg.lr = adapter_lr(default_vlm(cfg.vlm, cfg.vlm_checkpoint) if m.uses_vlm else "", cfg.task)
     preset = ppo_preset(cfg, task_cfg)
     for name, field_name in (("ppo_lr", "lr"), ("gamma", "gamma"), ("lam", "lam"), ("clip", "clip"),
                              ("ppo_epochs", "epochs"), ("ppo_minibatches", "minibatches"),

@@ -16,6 +16,14 @@ from saft_warp.vlm.openclip import cached_weights_file
 
 #: The backbone ``--vlm auto`` prefers, when its weights are on disk.
 PAPER_BACKBONE = ("ViT-B-16", "laion2b_s34b_b88k")
+#: The paper's adapter learning rate (Adam, ViT-B-16), the default of every backbone without its own entry.
+PAPER_ADAPTER_LR = 1e-6
+#: Adapter learning rates per backbone (the name before any ':tag') and task. saft-tiny is ~20x smaller than
+#: ViT-B-16 and its rewards move little at 1e-6 within a run's budget; its values come from the sweep in
+#: results/sweep/ (``python -m saft_warp.experiments sweep``), run on seeds that are not the reported ones.
+ADAPTER_LR: dict[str, dict[str, float]] = {
+    tiny.SAFT_TINY: {"cartpole": 1e-4, "mountaincar": 1e-4, "reach": 1e-4, "repose": 1e-4},
+}
 
 
 def split_vlm_name(name: str) -> tuple[str, str | None]:
@@ -43,6 +51,11 @@ def default_vlm(vlm: str, vlm_checkpoint: str | None = None) -> str:
         f"no reward model on disk: the {arch} {tag} weights are not cached (looked in {', '.join(looked)}) and "
         f"the embedded model ({tiny.default_weights_file()}) is missing; pass --vlm NAME --vlm-checkpoint FILE"
     )
+
+
+def adapter_lr(vlm: str, task: str) -> float:
+    """The default adapter learning rate of a backbone on a task (:data:`ADAPTER_LR`, else the paper's 1e-6)."""
+    return ADAPTER_LR.get(split_vlm_name(vlm)[0], {}).get(task, PAPER_ADAPTER_LR)
 
 
 def build_reward_model(task: str, vlm: str, vlm_checkpoint: str | None, alpha: float, seed: int, device: str) -> Any:

@@ -178,12 +178,27 @@ class Trainer:
         self.runner = make_runner(self.wrapped, runner_config(self.ppo, cfg.rollout_steps, cfg.save_interval),
                                   self.device, distributed_run=cfg.distributed)
         self.pretrainer = None
-        if self.method.pretrains and cfg.pretrain_updates:
-            plan = PretrainPlan(cfg.pretrain_updates, cfg.pretrain_batch, None, 20, "empirical",
-                                tuple(task_cfg.reward_range))
+        self.branched_from: Path | None = None
+        if self.method.pretrains and cfg.operating_point is not None:
+            self._branch_from(cfg.operating_point)
+        elif self.method.pretrains and cfg.pretrain_updates:
+            plan = PretrainPlan(cfg.pretrain_updates, cfg.pretrain_batch, cfg.pretrain_until_epic or None,
+                                cfg.pretrain_check_every, cfg.pretrain_scaling, tuple(task_cfg.reward_range))
             self.pretrainer = Pretrainer(self.env, self.reward_model, plan, self.saft_config(), self.rank_seed + 11)
         self.eval_set = RunEvalSet(self.env, cfg.epic_states, cfg.seed + 7, cfg.update_batch) \
             if self.reward_model is not None else None
+
+    def _branch_from(self, path: str) -> None:
+        """Start from the adapters of another run's checkpoint (its operating point) instead of pretraining: the
+        checkpoint must be of this task and this reward model (its backbone name carries the weights' hash)."""
+        source = Path(path)
+        if source.is_dir():
+            source = checkpoints.file_of(source, 0)
+        ckpt = checkpoints.load(source, self.device, expect={"task": self.cfg.task})
+        if ckpt.state.get("reward_model") is None:
+            raise ValueError(f"--operating-point {path}: a run without a reward model (method {ckpt.header['method']})")
+        self.reward_model.load_state_dict(ckpt.state["reward_model"])
+        self.branched_from = source
 
     def _make_sampler(self, cfg: TrainConfig, task_cfg: Any) -> RolloutSampler:
         m = self.method
@@ -218,6 +233,7 @@ class Trainer:
             f"lambda {p.lam}, clip {p.clip}, entropy {p.entropy_coef:g}, init std {p.init_std:g}, obs norm "
             f"{'on' if p.obs_normalization else 'off'}, reward x{p.reward_scale:g}; {env.num_obs} observations, "
             f"{env.num_actions} actions in [-{env.cfg.action_limit:g}, {env.cfg.action_limit:g}]",
+            *([f"operating point: the adapters of {self.branched_from}"] if self.branched_from else []),
             f"run folder: {self.run_dir}",
             "settings: " + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(self.cfg).items()),
         ]
@@ -315,7 +331,7 @@ class Trainer:
                           flush=True)
             elif main:
                 atomic_write_json(self.run_dir / "config.json", dataclasses.asdict(cfg))
-            if self.eval_set is not None and cfg.epic_interval:
+            if self.eval_set is not None and (cfg.epic_interval or self.pretrainer is not None):
                 self.eval_set.load_or_collect(self.run_dir / "eval_set.safetensors", write=main)
             if self.pretrainer is not None and not self.pretrainer.finished:
                 self._pretrain(writer)
@@ -357,6 +373,11 @@ class Trainer:
             raise SystemExit(128 + (self.stop.signum or signal.SIGTERM))
         self.env.reset()
         self.save(0)  # the operating point: every method of this seed branches from these adapters
+        if main:
+            p = self.pretrainer
+            target = f" (target {plan.until_epic:g})" if plan.until_epic else ""
+            epic = f"; held-out EPIC {p.reached_epic:.4f}{target}" if p.reached_epic is not None else ""
+            print(f"pretrained: {p.done} of {plan.updates} updates{epic}", flush=True)
 
     def _iterations(self, writer: Any) -> dict:
         cfg, main = self.cfg, self.rank.is_main
