@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 
 import imageio.v2 as imageio
+import torch
 import pytest
 
 from saft_warp.experiments.__main__ import main as experiments_main
@@ -74,8 +75,13 @@ def test_epic_table_has_before_and_after_for_each_seed(out, cache):
     for run in data["runs"]:
         assert run["method"] == "saft-cal" and run["epic_before"]["states"] == 16
         assert set(run["epic_after"]) == {"epic", "epic_random", "epic_policy", "states"}
-    assert data["table"]["header"][2:4] == ["EPIC before", "EPIC after"]
-    assert "±" in data["table"]["rows"][0][3]  # mean ± std over the two seeds
+    header = data["table"]["header"]
+    assert header[2:4] == ["ours before", "ours after"] and header[6:8] == ["paper before", "paper after"]
+    row = data["table"]["rows"][0]
+    assert "±" in row[3] and row[6:8] == ["0.4306", "0.2782"]  # mean ± std over the two seeds; the paper's Table 2
+    # Before is the shared operating point: one per seed, which the SAFT run branched from.
+    points = {Path(r["fields"]["operating_point"]).name for r in data["runs"]}
+    assert points == {"cartpole_base_point_s0", "cartpole_base_point_s1"}
 
 
 def test_a_given_gt_policy_makes_the_policy_half(out, cache, tmp_path):
@@ -113,7 +119,7 @@ def test_finished_runs_are_reused(out, cache, capsys):
     capsys.readouterr()
     smoke("averaging", out, cache)
     text = capsys.readouterr().out
-    assert text.count("reusing") == 3  # base, averaging, saft-cal
+    assert text.count("reusing") == 4  # the operating point, then base, averaging and saft-cal from it
 
 
 def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
@@ -148,3 +154,25 @@ def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tmp_path, cache, capsys):
+    first = smoke("epic", tmp_path / "a", cache, "--iterations", "4")
+    run_dir = Path(first["runs"][0]["run_dir"])
+    from saft_warp.rl import checkpoints
+
+    finished = checkpoints.load(run_dir / "checkpoint_4.safetensors").state
+    (run_dir / "checkpoint_4.safetensors").unlink()  # a machine lost after iteration 3
+    capsys.readouterr()
+    again = smoke("epic", tmp_path / "a", cache, "--iterations", "4")
+    assert "resuming" in capsys.readouterr().out
+    resumed = checkpoints.load(run_dir / "checkpoint_4.safetensors").state
+    for part in ("reward_model", "ppo"):
+        a, b = finished[part], resumed[part]
+        keys = a["adapter"] if part == "reward_model" else a["actor_state_dict"]
+        other = b["adapter"] if part == "reward_model" else b["actor_state_dict"]
+        assert all(torch.equal(keys[k], other[k]) for k in keys), part
+    assert again["runs"][0]["epic_after"] == first["runs"][0]["epic_after"]
+    parallel = smoke("epic", tmp_path / "b", cache, "--iterations", "4", "--seeds", "0,1", "--jobs", "2")
+    assert parallel["runs"][0]["epic_after"]["epic"] == pytest.approx(first["runs"][0]["epic_after"]["epic"],
+                                                                      abs=1e-4)

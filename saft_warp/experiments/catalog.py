@@ -56,7 +56,7 @@ def _method_runs(ctx: Context, tasks: list[str], methods_of: Callable[[str], lis
                  seeds: list[int]) -> dict[tuple[str, str], list]:
     """Train every (task, method, seed); reward-model runs keep their pretrained checkpoint_0.
     Returns {(task, method): [(spec, result), ...]}."""
-    plan = [RunSpec(t, m, s) for t in tasks for m in methods_of(t) for s in seeds]
+    plan = ctx.branched([RunSpec(t, m, s) for t in tasks for m in methods_of(t) for s in seeds])
     done = ctx.train_all(plan)
     grouped: dict[tuple[str, str], list] = {}
     for spec, result in zip(plan, done):
@@ -72,8 +72,9 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
         ctx.prepare_eval_sets(tasks)
     grouped = _method_runs(ctx, tasks, methods_of, seeds)
     records, rows = [], []
-    fig, axes = _grid(len(tasks), plt)
-    for ax, task in zip(axes, tasks):
+    fig, grid = plt.subplots(2, max(len(tasks), 1), figsize=(5 * max(len(tasks), 1), 7), squeeze=False,
+                             constrained_layout=True)
+    for ax, success_ax, task in zip(grid[0], grid[1], tasks):
         groups = {}
         for method in methods_of(task):
             members = grouped[(task, method)]
@@ -92,6 +93,7 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
                 row.insert(4, pm(epics) if epics else "-")
             rows.append(row)
         plot_curves(ax, groups, title=f"{task}")
+        plot_curves(success_ax, groups, key=envs.task_config(task).success_metric, title=f"{task}: success")
     fig.suptitle(title)
     header = ["task", "method", "final gt reward / step", "final gt return"]
     if with_epic:
@@ -110,12 +112,14 @@ def policy(ctx: Context) -> None:
 
 
 def epic(ctx: Context) -> None:
-    """EPIC distance to the ground truth before and after SAFT (paper Table 1)."""
+    """EPIC distance to the ground truth before and after SAFT, the paper's Table 2 layout with the paper's
+    numbers beside ours. Before: the shared operating point (the pretrained adapters every method of a seed starts
+    from); after: the task's SAFT run (its paper auxiliary loss) from there."""
     plt = results.pyplot()
-    tasks = ctx.tasks(["cartpole"], ["cartpole", "mountaincar"], ALL_TASKS)
+    tasks = ctx.tasks(["cartpole"], ALL_TASKS, ALL_TASKS)
     seeds = ctx.seeds(5)
     ctx.prepare_eval_sets(tasks)
-    plan = [RunSpec(t, saft_method(t), s) for t in tasks for s in seeds]
+    plan = ctx.branched([RunSpec(t, saft_method(t), s) for t in tasks for s in seeds])
     done = ctx.train_all(plan)
     records, rows, bars = [], [], []
     for task in tasks:
@@ -129,8 +133,13 @@ def epic(ctx: Context) -> None:
             after.append(a["epic"])
             records.append(run_record(spec, r, epic_before=b, epic_after=a))
         paper = PAPER_EPIC.get(task, (math.nan, math.nan))
-        rows.append([task, saft_method(task), pm(before), pm(after), pm([x - y for x, y in zip(before, after)]),
-                     f"{paper[0]:.4f} -> {paper[1]:.4f}", len(seeds), len(ctx.eval_set(task))])
+        reduction = [(x - y) / x for x, y in zip(before, after) if math.isfinite(x) and x > 0]
+        m_after, s_after = mean_std(after)
+        m_before, _ = mean_std(before)
+        lower = math.isfinite(m_after) and m_after + s_after < m_before
+        rows.append([task, saft_method(task), pm(before), pm(after), pm([100 * r for r in reduction], 3) + " %",
+                     "yes" if lower else "no", f"{paper[0]:.4f}", f"{paper[1]:.4f}",
+                     f"{100 * (paper[0] - paper[1]) / paper[0]:.0f} %", len(seeds), len(ctx.eval_set(task))])
         bars.append((task, mean_std(before), mean_std(after)))
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.8), constrained_layout=True)
     xs = range(len(bars))
@@ -143,36 +152,42 @@ def epic(ctx: Context) -> None:
     ax.set_ylim(0, 1.15)
     ax.set_ylabel("EPIC distance to the ground truth (lower is better)")
     ax.legend(loc="upper center", ncol=3, fontsize=8)
-    ax.set_title("EPIC distance before and after SAFT")
-    header = ["task", "SAFT", "EPIC before", "EPIC after", "reduction", "paper before -> after", "seeds", "states"]
-    ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows}}, fig,
-              results.markdown_table(header, rows), seeds)
+    ax.set_title(f"EPIC distance before and after SAFT ({ctx.vlm}; mean and std over {len(seeds)} seeds)")
+    header = ["task", "SAFT", "ours before", "ours after", "ours relative reduction", "after + std < before",
+              "paper before", "paper after", "paper reduction", "seeds", "states"]
+    ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows},
+               "note": "ours: mean ± one standard deviation over seeds; settings (adapter lr, SAFT budget) were "
+                       "chosen on other seeds (results/sweep/)"}, fig, results.markdown_table(header, rows), seeds)
 
 
 def labels(ctx: Context) -> None:
-    """Binary comparisons saved: the oracle queries PbRL needs to match SAFT's final performance (Table 2)."""
+    """Binary comparisons saved (paper Table 3): the oracle queries PbRL needs until its EPIC distance (on the
+    run's held-out set) matches SAFT's final one, both from the same operating point."""
     plt = results.pyplot()
-    tasks = ctx.tasks(["cartpole"], ["cartpole", "mountaincar"], ALL_TASKS)
+    tasks = ctx.tasks(["cartpole"], ALL_TASKS, ALL_TASKS)
     seeds = ctx.seeds(5)
     pbrl_iterations = ctx.args.pbrl_iterations
     plan = []
+    every = {"epic_interval": 1 if ctx.size_name == "tiny" else 2}  # the EPIC curves the match is read from
     for t in tasks:
         for s in seeds:
-            plan.append(RunSpec(t, saft_method(t), s))
+            plan.append(RunSpec(t, saft_method(t), s, fields=every))
             fields = {"iterations": pbrl_iterations} if pbrl_iterations else {}
-            plan.append(RunSpec(t, "pbrl", s, fields=fields))
+            plan.append(RunSpec(t, "pbrl", s, fields={**every, **fields}))
+    plan = ctx.branched(plan)
     done = dict(zip((p.name for p in plan), ctx.train_all(plan)))
     records, rows = [], []
     fig, axes = _grid(len(tasks), plt)
     for ax, task in zip(axes, tasks):
         needed, matched, saft_final, pbrl_final = [], 0, [], []
         for s in seeds:
-            saft_spec, pbrl_spec = RunSpec(task, saft_method(task), s), RunSpec(task, "pbrl", s)
+            saft_spec = next(p for p in plan if (p.task, p.method, p.seed) == (task, saft_method(task), s))
+            pbrl_spec = next(p for p in plan if (p.task, p.method, p.seed) == (task, "pbrl", s))
             saft_run, pbrl_run = done[saft_spec.name], done[pbrl_spec.name]
-            target = final(saft_run)["final_gt_reward"]
-            match = queries_to_match(curve(pbrl_run), target)
+            target = tail_mean(curve(saft_run).get("epic", []))
+            match = queries_to_match(curve(pbrl_run), target, key="epic", higher_is_better=False)
             saft_final.append(target)
-            pbrl_final.append(final(pbrl_run)["final_gt_reward"])
+            pbrl_final.append(tail_mean(curve(pbrl_run).get("epic", [])))
             if match["matched"]:
                 matched += 1
                 needed.append(match["queries"])
@@ -184,7 +199,7 @@ def labels(ctx: Context) -> None:
             if match["matched"]:
                 ax.axvline(match["queries"], color=line.get_color(), linestyle=":", linewidth=1)
         ax.set_xlabel("oracle preference queries (binary comparisons)")
-        ax.set_ylabel("ground-truth reward per step (trailing mean)")
+        ax.set_ylabel("EPIC distance, held-out set (trailing mean)")
         ax.set_title(task)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -192,26 +207,29 @@ def labels(ctx: Context) -> None:
                      for s in seeds if done[RunSpec(task, "pbrl", s).name].rows), default=math.nan)
         rows.append([task, pm(saft_final), pm(pbrl_final), pm(needed) if needed else f"> {results.fmt(total)}",
                      f"{matched}/{len(seeds)}", PAPER_COMPARISONS_SAVED.get(task, "-")])
-    fig.suptitle("Queries PbRL needs to match SAFT's final performance")
-    header = ["task", "SAFT final gt reward", "PbRL final gt reward", "queries to match", "seeds matched",
+    fig.suptitle("Queries PbRL needs to match SAFT's EPIC distance")
+    header = ["task", "SAFT final EPIC", "PbRL final EPIC", "queries to match", "seeds matched",
               "paper comparisons saved"]
     ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows}}, fig,
               results.markdown_table(header, rows), seeds)
 
 
-def queries_to_match(pbrl_curve: dict[str, list[float]], target: float, fraction: float = 0.1) -> dict:
+def queries_to_match(pbrl_curve: dict[str, list[float]], target: float, fraction: float = 0.1,
+                     key: str = "gt_reward", higher_is_better: bool = True) -> dict:
     """The oracle queries PbRL has spent when it matches ``target`` for good: the first iteration (with a full
-    trailing window of ``fraction`` of the run) from which its trailing-mean ground-truth reward stays at or
-    above ``target`` to the end. Sustained, because early iterations can score high by chance (a CartPole
-    pole starts at rest); unmatched when PbRL ends below the target."""
-    values = pbrl_curve.get("gt_reward", [])
+    trailing window of ``fraction`` of the run) from which the trailing mean of ``key`` stays at or beyond
+    ``target`` (above, or below for a distance) to the end. Sustained, because early iterations can score well by
+    chance; unmatched when PbRL ends short of the target. Iterations without a value (EPIC is measured every few)
+    keep the last trailing mean."""
+    values = pbrl_curve.get(key, [])
     queries = pbrl_curve.get("queries", [])
     window = max(1, math.ceil(len(values) * fraction))
     smoothed = [tail_mean(values[max(0, i + 1 - window):i + 1], 1.0) for i in range(len(values))]
     first = None
     if math.isfinite(target):
         for i in range(len(smoothed) - 1, window - 2, -1):  # walk back while the match holds
-            if not (math.isfinite(smoothed[i]) and smoothed[i] >= target):
+            value = smoothed[i]
+            if not (math.isfinite(value) and (value >= target if higher_is_better else value <= target)):
                 break
             first = i
     if first is not None:

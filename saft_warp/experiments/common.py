@@ -7,14 +7,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
-from saft_warp.rl.config import resolve
+from saft_warp.rl.config import TrainConfig, resolve
+from saft_warp.rl.models import saft_budget
+from saft_warp.rl.trainer import default_threads
 from saft_warp.saft.methods import method, saft_method_of
 
 SIZE_NAMES = ("tiny", "cpu", "quick", "full")
@@ -63,6 +67,8 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                                                                  f"{COMMITTED_RESULTS})")
     p.add_argument("--cache-dir", default=None,
                    help="evaluation sets and gt policies (default: OUT_DIR/eval/cache, git-ignored)")
+    p.add_argument("--jobs", type=int, default=1, help="runs trained at once, each in its own process (1: one after "
+                                                      "the other, in this process)")
     p.add_argument("--tasks", type=str_list, default=None, help="comma-separated tasks (default: the experiment's)")
     p.add_argument("--seeds", type=int_list, default=None, help="comma-separated seeds (default: the size's)")
     p.add_argument("--iterations", type=int, default=None, help="PPO iterations per run (default: the size's)")
@@ -157,32 +163,83 @@ class Context:
 
     # -- runs ------------------------------------------------------------------------------------------------
     def train_all(self, specs: list[RunSpec]) -> list[runs.RunResult]:
-        """Train (or reuse) every run of the plan in order, printing progress and an estimate of the time left."""
-        self._planned += len(specs)
-        return [self.train(spec) for spec in specs]
+        """Train (or reuse, or resume) every run of the plan, ``--jobs`` of them at once in their own processes
+        (one in this process with ``--jobs 1``), printing progress and an estimate of the time left."""
+        self._planned += len([s for s in specs if s.name not in self.results])
+        todo = list(dict.fromkeys(s.name for s in specs if s.name not in self.results))
+        by_name = {s.name: s for s in specs}
+        if self.args.jobs > 1 and len(todo) > 1:
+            threads = max(1, default_threads() // self.args.jobs)
+            with ProcessPoolExecutor(max_workers=self.args.jobs, mp_context=mp.get_context("spawn")) as workers:
+                running = {}
+                for name in todo:
+                    cfg = dataclasses.replace(self.config(by_name[name]), threads=threads)
+                    self._announce(by_name[name], cfg)
+                    running[workers.submit(runs.run_training, cfg, max(1, cfg.iterations // 5), name)] = name
+                for future in as_completed(running):
+                    self._finished(by_name[running[future]], future.result())
+        for name in todo:
+            if name not in self.results:
+                spec = by_name[name]
+                cfg = self.config(spec)
+                self._announce(spec, cfg)
+                self._finished(spec, runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label=name))
+        return [self.results[s.name] for s in specs]
 
     def train(self, spec: RunSpec) -> runs.RunResult:
-        if spec.name in self.results:
-            return self.results[spec.name]
+        return self.train_all([spec])[0]
+
+    def config(self, spec: RunSpec) -> TrainConfig:
+        """The main job's configuration of a planned run."""
         size = self.size(spec.task)
         cfg = runs.train_config(spec.task, spec.method, size, spec.seed, self.device, self.runs_dir, spec.name,
                                 vlm=spec.vlm or self.vlm,
                                 vlm_checkpoint=spec.vlm_checkpoint or self.args.vlm_checkpoint, **spec.fields)
+        if spec.fields.get("iterations") is None and self.args.iterations is None and method(spec.method).updates:
+            budget = saft_budget(cfg.vlm, spec.task)
+            cfg = dataclasses.replace(cfg, iterations=budget or cfg.iterations)
+            cfg.save_interval = max(1, cfg.iterations // 4)
+        return cfg
+
+    def operating_point(self, task: str, seed: int, **fields: Any) -> RunSpec:
+        """The run whose pretraining every reward-model method of (task, seed) branches from: the base model
+        pretrained to the task's operating point, no PPO iteration (its checkpoint_0 holds the adapters)."""
+        return RunSpec(task, "base", seed, tag="point", fields={"iterations": 0, **fields})
+
+    def branched(self, specs: list[RunSpec]) -> list[RunSpec]:
+        """``specs`` with every reward-model run that sets no pretraining of its own starting from its (task,
+        seed)'s operating point, which is trained first (once)."""
+        points = {}
+        for spec in specs:
+            if method(spec.method).uses_vlm and "pretrain_updates" not in spec.fields:
+                key = (spec.task, spec.seed, spec.vlm)
+                points.setdefault(key, dataclasses.replace(self.operating_point(spec.task, spec.seed), vlm=spec.vlm))
+        done = dict(zip(points, self.train_all(list(points.values()))))
+        out = []
+        for spec in specs:
+            key = (spec.task, spec.seed, spec.vlm)
+            if key in done and method(spec.method).uses_vlm and "pretrain_updates" not in spec.fields:
+                spec = dataclasses.replace(spec, fields={**spec.fields, "operating_point": str(done[key].run_dir)})
+            out.append(spec)
+        return out
+
+    def _announce(self, spec: RunSpec, cfg: TrainConfig) -> None:
         self._planned = max(self._planned, self._done + 1)
-        pretrain = resolve(cfg).pretrain_updates if method(spec.method).pretrains else 0
+        pretrain = resolve(cfg).pretrain_updates if method(spec.method).pretrains and not cfg.operating_point else 0
         print(f"[{self.name} {self._done + 1}/{self._planned}] {spec.name}: "
-              + (f"{pretrain} pretraining updates, then " if pretrain else "") + f"{cfg.iterations} iterations",
-              flush=True)
-        result = runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label=spec.name)
+              + (f"up to {pretrain} pretraining updates, then " if pretrain else "")
+              + f"{cfg.iterations} iterations", flush=True)
+
+    def _finished(self, spec: RunSpec, result: runs.RunResult) -> None:
         self._done += 1
         self._train_s += result.wall_s
         elapsed = time.time() - self.started
         left = self._planned - self._done
-        eta = f", about {left * self._train_s / max(self._done, 1) / 60:.1f} min left" if left else ""
+        per_run = self._train_s / max(self._done, 1) / max(1, self.args.jobs)
+        eta = f", about {left * per_run / 60:.1f} min left" if left else ""
         print(f"  {spec.name}: {'reused' if result.reused else f'{result.wall_s:.1f} s'}; "
               f"{elapsed / 60:.1f} min elapsed{eta}", flush=True)
         self.results[spec.name] = result
-        return result
 
     # -- EPIC --------------------------------------------------------------------------------------------------
     @property

@@ -53,6 +53,16 @@ def default_vlm(vlm: str, vlm_checkpoint: str | None = None) -> str:
     )
 
 
+#: SAFT budgets (PPO iterations, one adapter update each) per backbone and task, where they differ from the
+#: experiment size's: saft-tiny's from the sweep in results/sweep/.
+SAFT_BUDGET: dict[str, dict[str, int]] = {}
+
+
+def saft_budget(vlm: str, task: str) -> int | None:
+    """The SAFT budget of a backbone on a task (:data:`SAFT_BUDGET`), None for the experiment size's own."""
+    return SAFT_BUDGET.get(split_vlm_name(default_vlm(vlm) if vlm == "auto" else vlm)[0], {}).get(task)
+
+
 def adapter_lr(vlm: str, task: str) -> float:
     """The default adapter learning rate of a backbone on a task (:data:`ADAPTER_LR`, else the paper's 1e-6)."""
     return ADAPTER_LR.get(split_vlm_name(vlm)[0], {}).get(task, PAPER_ADAPTER_LR)
