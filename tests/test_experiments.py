@@ -50,7 +50,8 @@ def test_smoke_run_writes_json_png_and_markdown(name, out, cache):
     folder = out / name
     # Provenance: the command, seeds, GPU ("cpu" here), wall clock.
     assert data["command"].startswith(f"python -m saft_warp.experiments {name} --quick")
-    assert data["seeds"] == [0] and data["gpu"] == "cpu" and data["wall_clock_s"] > 0 and data["size"] == "tiny"
+    # (the sweep runs on seeds that are never reported)
+    assert data["seeds"] == ([100, 101] if name == "sweep" else [0]) and data["gpu"] == "cpu" and data["wall_clock_s"] > 0 and data["size"] == "tiny"
     assert data["table"]["rows"] and data["runs"]
     # Every run's final figure is the mean of its last 10 % of iterations (3 iterations: the last one).
     for run in data["runs"]:

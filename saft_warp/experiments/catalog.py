@@ -496,6 +496,10 @@ def backbone_unavailable(name: str, checkpoint: str | None) -> str | None:
 
 
 # name -> (function, one-line description, extra flags)
+def _flags_sweep(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--lrs", type=float_list, default=None, help="adapter learning rates (default 1e-6,1e-5,1e-4,1e-3)")
+
+
 def _flags_labels(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pbrl-iterations", type=int, default=None, help="PbRL run length (default: as SAFT's)")
 
@@ -521,6 +525,7 @@ def _flags_backbones(p: argparse.ArgumentParser) -> None:
 
 EXPERIMENTS: dict[str, tuple[Callable[[Context], None], str, Callable | None]] = {
     "gt": (learning.gt, "PPO on the ground truth: learning curves, success and time to target per task", None),
+    "sweep": (learning.sweep, "the adapter learning rate per task, on seeds that are not reported", _flags_sweep),
     "policy": (policy, "learning curves of gt, base, gbr and SAFT over seeds", None),
     "epic": (epic, "EPIC distance before and after SAFT (the paper's protocol)", None),
     "labels": (labels, "preference queries PbRL needs to match SAFT (comparisons saved)", _flags_labels),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import multiprocessing as mp
 import time
@@ -69,6 +70,9 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="evaluation sets and gt policies (default: OUT_DIR/eval/cache, git-ignored)")
     p.add_argument("--jobs", type=int, default=1, help="runs trained at once, each in its own process (1: one after "
                                                       "the other, in this process)")
+    p.add_argument("--adapter-lrs", default=None, metavar="SWEEP_JSON",
+                   help="the adapter learning rate per task chosen by a sweep (its sweep.json's chosen_lr), for "
+                        "every reward-model run that sets none (default: saft_warp.rl.models.ADAPTER_LR)")
     p.add_argument("--tasks", type=str_list, default=None, help="comma-separated tasks (default: the experiment's)")
     p.add_argument("--seeds", type=int_list, default=None, help="comma-separated seeds (default: the size's)")
     p.add_argument("--iterations", type=int, default=None, help="PPO iterations per run (default: the size's)")
@@ -122,6 +126,7 @@ class Context:
         self._scorers = None
         self._eval_sets: dict[str, sets.EvalSet] = {}
         self._gt_policies = self._parse_gt_policies(args.gt_policy)
+        self._adapter_lrs = json.loads(Path(args.adapter_lrs).read_text())["chosen_lr"] if args.adapter_lrs else {}
         self.tasks_left_out: list[str] = []
         self._done = 0
         self._planned = 0
@@ -195,6 +200,9 @@ class Context:
         cfg = runs.train_config(spec.task, spec.method, size, spec.seed, self.device, self.runs_dir, spec.name,
                                 vlm=spec.vlm or self.vlm,
                                 vlm_checkpoint=spec.vlm_checkpoint or self.args.vlm_checkpoint, **spec.fields)
+        chosen = self._adapter_lrs.get(spec.task)
+        if chosen is not None and "lr" not in spec.fields and method(spec.method).uses_vlm:
+            cfg = dataclasses.replace(cfg, lr=float(chosen))
         if spec.fields.get("iterations") is None and self.args.iterations is None and method(spec.method).updates:
             budget = saft_budget(cfg.vlm, spec.task)
             cfg = dataclasses.replace(cfg, iterations=budget or cfg.iterations)

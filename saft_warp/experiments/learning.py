@@ -1,10 +1,12 @@
-"""The ``gt`` experiment: does PPO learn each task from the ground truth? Learning curves of every task at its
+"""Experiments about learning itself. ``gt``: does PPO learn each task from the ground truth? Learning curves of every task at its
 world counts, over seeds, with the tuned PPO preset (the default of every method) and, on one seed, the paper's
 Table S3 preset; the success metric and the ground-truth reward against env-steps and wall-clock, and a table of
 the final success, the time to the task's target and the env-steps/s.
 
     python -m saft_warp.experiments gt --quick --out-dir results      # one GPU (results/gt/)
     python -m saft_warp.experiments gt --cpu --out-dir results        # CartPole and MountainCar, 2 CPU cores
+
+``sweep``: the adapter learning rate of a backbone per task, chosen on seeds that are not reported.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 
 from saft_warp import envs
 from saft_warp.eval import results
-from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, run_record, tail_mean
+from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, run_record, saft_method, tail_mean
 
 #: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
 PLANS: dict[str, dict[str, list[tuple[int, int]]]] = {
@@ -144,3 +146,47 @@ def gt(ctx: Context) -> None:
     table = results.markdown_table(header, list(rows))
     ctx.write({"tasks": tasks, "size": size, "runs": records, "cells": list(summaries),
                "table": {"header": header, "rows": list(rows)}}, _figure(cells), table, seeds)
+
+
+#: Adapter learning rates the sweep tries, and the seeds it runs on: not the reported ones (0-4).
+SWEEP_LRS = (1e-6, 1e-5, 1e-4, 1e-3)
+SWEEP_SEEDS = (100, 101)
+
+
+def sweep(ctx: Context) -> None:
+    """The adapter learning rate of a backbone per task, chosen on seeds that are not reported: EPIC before and
+    after SAFT (the task's paper loss, from the shared operating point) for each rate; the one with the largest
+    mean relative reduction is what ``saft_warp.rl.models.ADAPTER_LR`` takes for the backbone."""
+    plt = results.pyplot()
+    tasks = ctx.tasks(["cartpole"], list(envs.tasks()), list(envs.tasks()))
+    seeds = list(ctx.args.seeds) if ctx.args.seeds else list(SWEEP_SEEDS)
+    lrs = list(ctx.args.lrs or SWEEP_LRS)
+    ctx.prepare_eval_sets(tasks)
+    plan = ctx.branched([RunSpec(t, saft_method(t), s, tag=f"lr{lr:g}", fields={"lr": lr})
+                         for t in tasks for lr in lrs for s in seeds])
+    done = ctx.train_all(plan)
+    records, rows, chosen = [], [], {}
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False, constrained_layout=True)
+    for ax, task in zip(axes[0], tasks):
+        means = []
+        for lr in lrs:
+            reductions = []
+            for spec, r in zip(plan, done):
+                if spec.task == task and spec.fields["lr"] == lr:
+                    b, a = ctx.epic(task, r.pretrained_checkpoint), ctx.epic(task, r.final_checkpoint)
+                    reductions.append((b["epic"] - a["epic"]) / b["epic"] if b["epic"] > 0 else math.nan)
+                    records.append(run_record(spec, r, epic_before=b, epic_after=a))
+            means.append(mean_std(reductions))
+            rows.append([task, f"{lr:g}", pm([100 * x for x in reductions], 3) + " %", len(reductions)])
+        best = max(range(len(lrs)), key=lambda i: means[i][0] if math.isfinite(means[i][0]) else -math.inf)
+        chosen[task] = lrs[best]
+        ax.errorbar(lrs, [100 * m for m, _ in means], yerr=[100 * s for _, s in means], marker="o", capsize=3)
+        ax.set_xscale("log")
+        ax.axhline(0, color="grey", linewidth=0.8)
+        ax.set_xlabel("adapter learning rate")
+        ax.set_ylabel("EPIC reduction [%]")
+        ax.set_title(f"{task}: chosen {lrs[best]:g}")
+    fig.suptitle(f"Adapter learning rate sweep ({ctx.vlm}; seeds {seeds}, not the reported ones)")
+    header = ["task", "adapter lr", "EPIC relative reduction (mean ± std)", "seeds"]
+    ctx.write({"tasks": tasks, "lrs": lrs, "chosen_lr": chosen, "runs": records,
+               "table": {"header": header, "rows": rows}}, fig, results.markdown_table(header, rows), seeds)

@@ -15,7 +15,7 @@ from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.envs.task import PPO_PRESETS, PpoSettings, paper_ppo
-from saft_warp.rl.models import adapter_lr, default_vlm
+from saft_warp.rl.models import adapter_lr, default_vlm, pretrain_lr
 from saft_warp.saft.methods import METHODS, method
 from saft_warp.settings import check_ranges, setting
 
@@ -49,6 +49,8 @@ class TrainConfig:
                                                       "paper's EPIC before SAFT; 0: use the whole budget)",
                                                 low=0.0, high=1.0)
     pretrain_check_every: int = setting(20, "pretraining updates between EPIC checks", low=1)
+    pretrain_lr: float | None = setting(None, "Adam learning rate of pretraining (default: the backbone's, "
+                                              "saft_warp.rl.models.PRETRAIN_LR)", low=0.0, low_open=True)
     pretrain_scaling: str = setting("empirical", "ground truth scaled to [-1, 1] by the min and max seen "
                                                  "(empirical, the paper's) or by the task's declared range, clipped",
                                     choices=("empirical", "declared"))
@@ -146,8 +148,11 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         cfg.alpha = m.alpha
     if cfg.pretrain_until_epic is None:
         cfg.pretrain_until_epic = task_cfg.epic_operating_point
+    backbone = default_vlm(cfg.vlm, cfg.vlm_checkpoint) if m.uses_vlm else ""
     if cfg.lr is None:
-        cfg.lr = adapter_lr(default_vlm(cfg.vlm, cfg.vlm_checkpoint) if m.uses_vlm else "", cfg.task)
+        cfg.lr = adapter_lr(backbone, cfg.task)
+    if cfg.pretrain_lr is None:
+        cfg.pretrain_lr = pretrain_lr(backbone)
     preset = ppo_preset(cfg, task_cfg)
     for name, field_name in (("ppo_lr", "lr"), ("gamma", "gamma"), ("lam", "lam"), ("clip", "clip"),
                              ("ppo_epochs", "epochs"), ("ppo_minibatches", "minibatches"),

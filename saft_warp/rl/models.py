@@ -53,6 +53,9 @@ def default_vlm(vlm: str, vlm_checkpoint: str | None = None) -> str:
     )
 
 
+#: Pretraining learning rates per backbone (the operating point; the paper's 1e-6 otherwise). saft-tiny's is chosen
+#: a priori, not tuned: at 1e-6 its pretraining loss does not fall within the tasks' budgets.
+PRETRAIN_LR: dict[str, float] = {tiny.SAFT_TINY: 1e-4}
 #: SAFT budgets (PPO iterations, one adapter update each) per backbone and task, where they differ from the
 #: experiment size's: saft-tiny's from the sweep in results/sweep/.
 SAFT_BUDGET: dict[str, dict[str, int]] = {}
@@ -61,6 +64,11 @@ SAFT_BUDGET: dict[str, dict[str, int]] = {}
 def saft_budget(vlm: str, task: str) -> int | None:
     """The SAFT budget of a backbone on a task (:data:`SAFT_BUDGET`), None for the experiment size's own."""
     return SAFT_BUDGET.get(split_vlm_name(default_vlm(vlm) if vlm == "auto" else vlm)[0], {}).get(task)
+
+
+def pretrain_lr(vlm: str) -> float:
+    """The pretraining learning rate of a backbone (:data:`PRETRAIN_LR`, else the paper's 1e-6)."""
+    return PRETRAIN_LR.get(split_vlm_name(vlm)[0], PAPER_ADAPTER_LR)
 
 
 def adapter_lr(vlm: str, task: str) -> float:

@@ -184,7 +184,8 @@ class Trainer:
         elif self.method.pretrains and cfg.pretrain_updates:
             plan = PretrainPlan(cfg.pretrain_updates, cfg.pretrain_batch, cfg.pretrain_until_epic or None,
                                 cfg.pretrain_check_every, cfg.pretrain_scaling, tuple(task_cfg.reward_range))
-            self.pretrainer = Pretrainer(self.env, self.reward_model, plan, self.saft_config(), self.rank_seed + 11)
+            pretrain_cfg = dataclasses.replace(self.saft_config(), lr=cfg.pretrain_lr)
+            self.pretrainer = Pretrainer(self.env, self.reward_model, plan, pretrain_cfg, self.rank_seed + 11)
         self.eval_set = RunEvalSet(self.env, cfg.epic_states, cfg.seed + 7, cfg.update_batch) \
             if self.reward_model is not None else None
 

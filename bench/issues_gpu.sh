@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# The GPU runs of the learning, SAFT-effect and trust issues, in phases that each fit one call, on one warm
+# machine (after the bundle's parts: bench/README.md). Runs live in /tmp/exp (kept between calls on the machine),
+# so a phase cut short by its time limit resumes in the next call: finished runs are reused, interrupted ones
+# resumed from their last checkpoint. Each call packs what exists so far into $OUT/results.tgz.
+#   bash bench/issues_gpu.sh SECONDS learn   # experiments gt (every task, 3 seeds) and sweep (saft-tiny's lr)
+#   bash bench/issues_gpu.sh SECONDS saft    # sweep (finished), experiments epic (5 seeds), bench/soak.py
+#   bash bench/issues_gpu.sh SECONDS more    # experiments policy and labels
+# DRY=1 runs each phase tiny on the CPU (checks the script here).
+set -u
+left=${1:?seconds left in the call}
+phase=${2:?learn, saft or more}
+here=$(cd "$(dirname "$0")" && pwd)
+start=$(date +%s)
+final=${OUT:-/tmp/out}
+mkdir -p "$final"
+if [[ ${DRY:-0} == 1 ]]; then
+  size=(--tiny --device cpu); jobs=2; soak=(--device cpu --quick --env-steps 64 --out /tmp/exp/soak.json)
+  python=(python); root=$(cd "$here/.." && pwd)
+else
+  size=(--quick --device cuda:0); jobs=${JOBS:-6}; soak=(--device cuda:0 --out /tmp/exp/soak.json)
+  OUT=/tmp/layout bash "$here/gpu_job.sh" > /dev/null 2>&1  # lays the package out under /tmp/src, checks imports
+  export PYTHONPATH=/tmp/src${PYTHONPATH:+:$PYTHONPATH}
+  python=(python); root=/tmp/src
+fi
+export PYTHONUNBUFFERED=1
+common=(--out-dir /tmp/exp --cache-dir /tmp/expcache --jobs "$jobs")
+find_gt_policies() {  # the gt experiment's seed-0 runs at the paper's world counts: the EPIC sets' policy half
+  gt_policies=()
+  local pair task n run
+  for pair in cartpole:64 mountaincar:9 reach:1024; do
+    task=${pair%%:*}; n=${pair##*:}
+    [[ ${DRY:-0} == 1 ]] && n=4
+    run=/tmp/exp/gt/runs/${task}_gt_tuned_n${n}_s0
+    [[ -f $run/checkpoint_0.safetensors || -n $(ls "$run"/checkpoint_*.safetensors 2>/dev/null) ]] \
+      && gt_policies+=(--gt-policy "$task=$run")
+  done
+}
+
+remaining() { echo $(( left - ($(date +%s) - start) - 25 )); }  # 25 s to pack
+job() {  # NAME ARGS...: one experiment or benchmark under what time is left, its log beside the results
+  local name=$1; shift
+  local limit; limit=$(remaining)
+  if (( limit < 20 )); then echo "=== $name: no time left"; return; fi
+  echo "=== $name (limit ${limit}s) $*"
+  (cd "$root" && timeout "$limit" "${python[@]}" "$@") > "/tmp/exp/$name.log" 2>&1
+  echo "rc=$? after $(( $(date +%s) - start ))s"; tail -n 12 "/tmp/exp/$name.log"
+}
+mkdir -p /tmp/exp
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee /tmp/exp/gpu.txt
+find_gt_policies
+case $phase in
+  learn)
+    job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}"
+    find_gt_policies
+    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" ;;
+  saft)
+    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}"
+    lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
+    job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
+  more)
+    lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
+    job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
+  *) echo "unknown phase $phase" >&2; exit 2 ;;
+esac
+# Everything but the run folders (and their checkpoints) comes back in one file.
+tar -C /tmp/exp --exclude='runs' --exclude='cache' -czf "$final/results.tgz" . && ls -la "$final"
