@@ -378,3 +378,38 @@ def test_bad_models_props_and_states(demo):
         r.render(other.state)
     with pytest.raises(TypeError, match="body_q"):
         r.render(object())
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--device", "cuda"], "CUDA is not available"),
+    (["--out", "/nonexistent/folder/grid.png"], "does not exist"),
+    (["--out", "{tmp}"], "is a folder"),
+    (["--scene", "nosuch"], "invalid choice"),
+    (["--num-envs", "0"], "must be an integer >= 1"),
+    (["--width", "5000"], "--width must lie in [16, 1024]"),
+])
+def test_command_line_misuse_is_one_line_with_status_2(tmp_path, capsys, argv, message):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--device", DEVICE, "--out", str(tmp_path / "g.png"), *argv])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and err[0].startswith("python -m saft_warp.render: error:")
+
+
+def test_help_names_every_scene_and_task(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert text.startswith("usage: python -m saft_warp.render")
+    for name in ("demo", "bench_cartpole", "cartpole", "mountaincar", "reach", "repose"):
+        assert name in text
+
+
+def test_command_line_renders_a_task_from_its_own_camera(tmp_path):
+    import imageio.v3 as iio
+
+    out = tmp_path / "reach.png"
+    assert main(["--scene", "reach", "--num-envs", "2", "--width", "32", "--height", "32", "--device", DEVICE,
+                 "--out", str(out)]) == 0
+    assert iio.imread(out).shape == (2 + 34, 2 * 34 + 2, 3)

@@ -441,7 +441,8 @@ class ReachEnv(WarpVecEnv):
 
     def read_success(self) -> dict[str, float]:
         """End-effector-to-goal distance in the image plane (xy, what the top camera sees) over the (world, step)
-        pairs since the last read: ``median_distance`` (to 1 mm), ``mean_distance`` [m], ``under_5cm``: the share
+        pairs since the last read: ``median_distance`` (the lower median, to 1 mm), ``mean_distance`` [m],
+        ``under_5cm``: the share
         within ``success_distance``."""
         out = self._success.means()
         cumulative = self._hist.cumsum(0)
