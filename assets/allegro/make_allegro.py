@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from saft_warp.assets.inertia import Box, Capsule, box_inertia
 from saft_warp.assets.inertia import link_inertial as inertial_of_shapes
 
 #: Capsule radius of every finger and thumb link [m] (Allegro links are 19.6 x 27.5 mm in section).
@@ -87,21 +88,6 @@ HAND_RGBA = "0.18 0.18 0.2 1"
 TIP_RGBA = "0.85 0.85 0.85 1"
 
 
-@dataclass
-class Capsule:
-    """A capsule from ``p0`` to ``p1`` (link frame) with radius ``r``."""
-
-    p0: tuple[float, float, float]
-    p1: tuple[float, float, float]
-    r: float = LINK_RADIUS
-
-
-@dataclass
-class Box:
-    """A box centred at ``pos`` (link frame, axis-aligned) with half extents ``half``."""
-
-    pos: tuple[float, float, float]
-    half: tuple[float, float, float]
 
 
 @dataclass
@@ -130,24 +116,10 @@ def _quat_z(angle: float) -> tuple[float, float, float, float]:
     return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
 
 
-def _volume(shape) -> float:
-    if isinstance(shape, Capsule):
-        length = float(np.linalg.norm(np.subtract(shape.p1, shape.p0)))
-        return math.pi * shape.r**2 * length + 4.0 / 3.0 * math.pi * shape.r**3
-    return 8.0 * float(np.prod(shape.half))
-
-
-def _centre(shape) -> np.ndarray:
-    if isinstance(shape, Capsule):
-        return 0.5 * (np.asarray(shape.p0, dtype=float) + np.asarray(shape.p1, dtype=float))
-    return np.asarray(shape.pos, dtype=float)
-
-
 def _inertia_about_centre(shape, mass: float) -> np.ndarray:
     """Inertia tensor of one solid primitive of ``mass`` about its centre, in the link frame."""
     if isinstance(shape, Box):
-        hx, hy, hz = shape.half
-        return mass / 3.0 * np.diag([hy * hy + hz * hz, hx * hx + hz * hz, hx * hx + hy * hy])
+        return box_inertia(shape, mass)
     # A solid capsule: cylinder (length L) plus two hemispherical caps, mass shared by volume.
     r = shape.r
     axis = np.subtract(shape.p1, shape.p0).astype(float)
@@ -165,7 +137,7 @@ def _inertia_about_centre(shape, mass: float) -> np.ndarray:
 
 def link_inertial(link: Link) -> tuple[np.ndarray, np.ndarray]:
     """(centre of mass, inertia tensor about it) of a link, its mass spread over its primitives by volume."""
-    return inertial_of_shapes(link.mass, link.shapes, _volume, _centre, _inertia_about_centre)
+    return inertial_of_shapes(link.mass, link.shapes, _inertia_about_centre)
 
 
 def finger_chain(name: str, y: float, splay: float) -> Link:
@@ -173,17 +145,17 @@ def finger_chain(name: str, y: float, splay: float) -> Link:
     r = LINK_RADIUS
     distal = Link(f"{name}_distal", (MIDDLE_LENGTH, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), f"{name}_joint_3",
                   (0.0, -1.0, 0.0), FINGER_LIMITS[3], FINGER_MASSES[3],
-                  [Capsule((0.0, 0.0, 0.0), (DISTAL_REACH - r, 0.0, 0.0))], TIP_RGBA)
+                  [Capsule((0.0, 0.0, 0.0), (DISTAL_REACH - r, 0.0, 0.0), r)], TIP_RGBA)
     middle = Link(f"{name}_middle", (PROXIMAL_LENGTH, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), f"{name}_joint_2",
                   (0.0, -1.0, 0.0), FINGER_LIMITS[2], FINGER_MASSES[2],
-                  [Capsule((0.0, 0.0, 0.0), (MIDDLE_LENGTH, 0.0, 0.0))], children=[distal])
+                  [Capsule((0.0, 0.0, 0.0), (MIDDLE_LENGTH, 0.0, 0.0), r)], children=[distal])
     proximal = Link(f"{name}_proximal", (KNUCKLE_LENGTH, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), f"{name}_joint_1",
                     (0.0, -1.0, 0.0), FINGER_LIMITS[1], FINGER_MASSES[1],
-                    [Capsule((0.0, 0.0, 0.0), (PROXIMAL_LENGTH, 0.0, 0.0))], children=[middle])
+                    [Capsule((0.0, 0.0, 0.0), (PROXIMAL_LENGTH, 0.0, 0.0), r)], children=[middle])
     # The knuckle's axis lies one link radius under the palm surface, so a straight finger is flush with it.
     return Link(f"{name}_knuckle", (0.0, y, -r), _quat_z(splay), f"{name}_joint_0", (0.0, 0.0, 1.0),
                 FINGER_LIMITS[0], FINGER_MASSES[0],
-                [Capsule((0.0, 0.0, 0.0), (KNUCKLE_LENGTH, 0.0, 0.0))], children=[proximal])
+                [Capsule((0.0, 0.0, 0.0), (KNUCKLE_LENGTH, 0.0, 0.0), r)], children=[proximal])
 
 
 def thumb_chain() -> Link:
@@ -193,14 +165,14 @@ def thumb_chain() -> Link:
     r = LINK_RADIUS
     base, swing, proximal, distal = THUMB_LENGTHS
     tip = Link("thumb_distal", (0.0, -proximal, 0.0), (1.0, 0.0, 0.0, 0.0), "thumb_joint_3", (-1.0, 0.0, 0.0),
-               THUMB_LIMITS[3], THUMB_MASSES[3], [Capsule((0.0, 0.0, 0.0), (0.0, -(distal - r), 0.0))], TIP_RGBA)
+               THUMB_LIMITS[3], THUMB_MASSES[3], [Capsule((0.0, 0.0, 0.0), (0.0, -(distal - r), 0.0), r)], TIP_RGBA)
     prox = Link("thumb_proximal", (0.0, -swing, 0.0), (1.0, 0.0, 0.0, 0.0), "thumb_joint_2", (-1.0, 0.0, 0.0),
-                THUMB_LIMITS[2], THUMB_MASSES[2], [Capsule((0.0, 0.0, 0.0), (0.0, -proximal, 0.0))], children=[tip])
+                THUMB_LIMITS[2], THUMB_MASSES[2], [Capsule((0.0, 0.0, 0.0), (0.0, -proximal, 0.0), r)], children=[tip])
     swing_link = Link("thumb_swing", (0.0, -base, 0.0), (1.0, 0.0, 0.0, 0.0), "thumb_joint_1", (0.0, 0.0, 1.0),
-                      THUMB_LIMITS[1], THUMB_MASSES[1], [Capsule((0.0, 0.0, 0.0), (0.0, -swing, 0.0))],
+                      THUMB_LIMITS[1], THUMB_MASSES[1], [Capsule((0.0, 0.0, 0.0), (0.0, -swing, 0.0), r)],
                       children=[prox])
     return Link("thumb_base", THUMB_BASE, (1.0, 0.0, 0.0, 0.0), "thumb_joint_0", (-1.0, 0.0, 0.0), THUMB_LIMITS[0],
-                THUMB_MASSES[0], [Capsule((0.0, 0.0, 0.0), (0.0, -base, 0.0))], children=[swing_link])
+                THUMB_MASSES[0], [Capsule((0.0, 0.0, 0.0), (0.0, -base, 0.0), r)], children=[swing_link])
 
 
 def palm() -> Link:

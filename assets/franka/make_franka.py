@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from saft_warp.assets.inertia import Box, Capsule, box_inertia
 from saft_warp.assets.inertia import link_inertial as inertial_of_shapes
 
 #: Franka's published modified-DH rows: (a_{i-1} [m], d_i [m], alpha_{i-1} [rad]) for joints 1..7.
@@ -56,21 +57,6 @@ TCP_OFFSET = 0.1034
 ARMATURE = 0.1
 
 
-@dataclass
-class Capsule:
-    """A capsule from ``p0`` to ``p1`` (link frame) with radius ``r``."""
-
-    p0: tuple[float, float, float]
-    p1: tuple[float, float, float]
-    r: float
-
-
-@dataclass
-class Box:
-    """A box centred at ``pos`` (link frame, axis-aligned) with half extents ``half``."""
-
-    pos: tuple[float, float, float]
-    half: tuple[float, float, float]
 
 
 @dataclass
@@ -112,24 +98,10 @@ def _quat_rotx(alpha: float) -> tuple[float, float, float, float]:
     return (math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0)
 
 
-def _volume(shape) -> float:
-    if isinstance(shape, Capsule):
-        length = float(np.linalg.norm(np.subtract(shape.p1, shape.p0)))
-        return math.pi * shape.r**2 * length + 4.0 / 3.0 * math.pi * shape.r**3
-    return 8.0 * float(np.prod(shape.half))
-
-
-def _centre(shape) -> np.ndarray:
-    if isinstance(shape, Capsule):
-        return 0.5 * (np.asarray(shape.p0) + np.asarray(shape.p1))
-    return np.asarray(shape.pos, dtype=float)
-
-
 def _inertia_about_centre(shape, mass: float) -> np.ndarray:
     """Inertia tensor of one primitive about its own centre, in the link frame."""
     if isinstance(shape, Box):
-        hx, hy, hz = shape.half
-        return mass / 3.0 * np.diag([hy * hy + hz * hz, hx * hx + hz * hz, hx * hx + hy * hy])
+        return box_inertia(shape, mass)
     # Capsule as a solid cylinder of the same mass whose length includes the caps: close enough for an
     # approximate link, and exact in its symmetry (axial vs transverse).
     axis = np.subtract(shape.p1, shape.p0).astype(float)
@@ -142,7 +114,7 @@ def _inertia_about_centre(shape, mass: float) -> np.ndarray:
 
 def link_inertial(link: Link) -> tuple[np.ndarray, np.ndarray]:
     """(centre of mass, inertia tensor about it) of a link, its mass spread over its primitives by volume."""
-    return inertial_of_shapes(link.mass, link.shapes, _volume, _centre, _inertia_about_centre)
+    return inertial_of_shapes(link.mass, link.shapes, _inertia_about_centre)
 
 
 def _add_link_contents(body: ET.Element, link: Link) -> None:

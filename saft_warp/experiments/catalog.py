@@ -82,7 +82,7 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
             finals, epics = [], []
             for spec, r in members:
                 extra = {}
-                if with_epic and method != "gt":
+                if with_epic and METHODS[method].uses_vlm:
                     extra["epic_after"] = ctx.epic(task, r.final_checkpoint)
                     epics.append(extra["epic_after"]["epic"])
                 records.append(run_record(spec, r, **extra))
