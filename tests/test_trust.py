@@ -236,3 +236,8 @@ def test_torch_threads_default_to_this_processes_share_of_the_cores(tmp_path):
 
     assert default_threads(1) == len(os.sched_getaffinity(0)) and default_threads(64) == 1
     assert sys.platform != "linux" or default_threads(2) == max(1, len(os.sched_getaffinity(0)) // 2)
+
+
+def test_envs_make_defaults_to_a_device_that_exists_here():
+    env = envs.make("cartpole", 2, image_size=(16, 16))
+    assert str(env.device) == ("cuda:0" if torch.cuda.is_available() else "cpu")

@@ -21,12 +21,12 @@ from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, 
 
 #: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
 PLANS: dict[str, dict[str, list[tuple[int, int]]]] = {
-    "tiny": {"cartpole": [(4, 3)], "mountaincar": [(4, 3)]},
+    "tiny": {"cartpole": [(4, 3)], "mountaincar": [(4, 3)], "reach": [(4, 3)], "repose": [(4, 3)]},
     # 2 CPU cores, under 10 minutes: the tasks with a cheap simulation, at their paper world counts.
     "cpu": {"cartpole": [(64, 250)], "mountaincar": [(9, 30)]},
     # One GPU: the paper's world counts and 1024.
     "quick": {"cartpole": [(64, 250), (1024, 120)], "mountaincar": [(9, 30), (1024, 20)],
-              "reach": [(1024, 400)], "repose": [(1024, 300)]},
+              "reach": [(1024, 200)], "repose": [(1024, 300)]},
     "full": {"cartpole": [(64, 500), (1024, 300)], "mountaincar": [(9, 60), (1024, 60)],
              "reach": [(64, 1500), (1024, 1000)], "repose": [(1024, 5000)]},
 }
@@ -48,7 +48,7 @@ def _plan(ctx: Context, tasks: list[str], seeds: list[int]) -> list[tuple[RunSpe
     size = ctx.size_name
     out, cells = [], {}
     for task in tasks:
-        for k, (num_envs, iterations) in enumerate(PLANS[size].get(task) or PLANS["quick"][task]):
+        for k, (num_envs, iterations) in enumerate(PLANS[size].get(task) or PLANS["quick"][task]):  # cpu: quick's
             for preset in ("tuned", "paper") if k == 0 else ("tuned",):
                 for seed in seeds if preset == "tuned" else seeds[:1]:
                     fields = {"ppo": preset, "num_envs": ctx.args.num_envs or num_envs,
@@ -129,7 +129,7 @@ def _figure(cells: list[Cell]) -> Any:
 def gt(ctx: Context) -> None:
     """Learning curves on the ground truth for every task (issue: policies that learn)."""
     size = ctx.size_name
-    tasks = ctx.tasks(list(PLANS["tiny"]), list(PLANS["quick"]), list(PLANS["full"]), list(PLANS["cpu"]))
+    tasks = ctx.tasks(["cartpole", "mountaincar"], list(PLANS["quick"]), list(PLANS["full"]), list(PLANS["cpu"]))
     seeds = ctx.seeds(3)
     plan = _plan(ctx, tasks, seeds)
     done = ctx.train_all([spec for spec, _ in plan])
