@@ -286,9 +286,11 @@ class WarpVecEnv(VecEnv):
             raise ValueError(f"env state does not match this environment: differing buffers "
                              f"{sorted(set(saved) ^ set(mine))}")
         for name, array in mine.items():
-            if tuple(saved[name].shape) != tuple(wp.to_torch(array).shape):  # a view: no copy to the host
-                raise ValueError(f"env state buffer {name}: shape {saved[name].shape}, expected {array.shape}")
-            array.assign(saved[name])
+            value = saved[name]
+            if tuple(value.shape) != tuple(wp.to_torch(array).shape):  # a view: no copy to the host
+                raise ValueError(f"env state buffer {name}: shape {value.shape}, expected {array.shape}")
+            # A checkpoint read onto a GPU holds CUDA tensors, which Warp's assign does not take: via the host.
+            array.assign(value.cpu().numpy() if isinstance(value, torch.Tensor) else value)
         self._current = int(state["current"])
         self.seed = int(state["seed"])
         wp.synchronize_device(self.wp_device)

@@ -136,9 +136,9 @@ def epic(ctx: Context) -> None:
         reduction = [(x - y) / x for x, y in zip(before, after) if math.isfinite(x) and x > 0]
         m_after, s_after = mean_std(after)
         m_before, _ = mean_std(before)
-        lower = math.isfinite(m_after) and m_after + s_after < m_before
+        lower = math.isfinite(m_after) and len(after) > 1 and m_after + s_after < m_before
         rows.append([task, saft_method(task), pm(before), pm(after), pm([100 * r for r in reduction], 3) + " %",
-                     "yes" if lower else "no", f"{paper[0]:.4f}", f"{paper[1]:.4f}",
+                     ("yes" if lower else "no") if len(after) > 1 else "n/a (1 seed)", f"{paper[0]:.4f}", f"{paper[1]:.4f}",
                      f"{100 * (paper[0] - paper[1]) / paper[0]:.0f} %", len(seeds), len(ctx.eval_set(task))])
         bars.append((task, mean_std(before), mean_std(after)))
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.8), constrained_layout=True)

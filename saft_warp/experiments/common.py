@@ -145,10 +145,11 @@ class Context:
         return dataclasses.replace(size, **over)
 
     def seeds(self, paper_seeds: int | None = None) -> list[int]:
-        """--seeds, else the size's; ``paper_seeds``: how many the paper used for this experiment (full size)."""
+        """--seeds, else ``paper_seeds`` of them (how many the experiment reports: 5 for the paper's tables, 3 for
+        the ground-truth curves) at every size but tiny, which runs the size's own (one)."""
         if self.args.seeds is not None:
             return list(self.args.seeds)
-        if self.size_name == "full" and paper_seeds is not None:
+        if self.size_name != "tiny" and paper_seeds is not None:
             return list(range(paper_seeds))
         return list(runs.size_named(self.size_name).seeds)
 
@@ -339,12 +340,14 @@ def curve(result: runs.RunResult) -> dict[str, list[float]]:
 
 
 def tail_mean(values: list[float], fraction: float = 0.1) -> float:
-    """Mean of the finite values among the last ``fraction`` of ``values`` (at least one value)."""
-    if not values:
+    """Mean of the last ``fraction`` of the finite values (at least one): an iteration without a value (no episode
+    ended in it, or no EPIC was measured) does not count, so a sparse metric's tail is its last values."""
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    if not finite:
         return math.nan
-    k = max(1, math.ceil(len(values) * fraction))
-    tail = [v for v in values[-k:] if math.isfinite(v)]
-    return sum(tail) / len(tail) if tail else math.nan
+    k = max(1, math.ceil(len(values) * fraction * len(finite) / len(values)))
+    tail = finite[-k:]
+    return sum(tail) / len(tail)
 
 
 def final(result: runs.RunResult) -> dict[str, float]:

@@ -53,9 +53,9 @@ def _plan(ctx: Context, tasks: list[str], seeds: list[int]) -> list[tuple[RunSpe
                 for seed in seeds if preset == "tuned" else seeds[:1]:
                     fields = {"ppo": preset, "num_envs": ctx.args.num_envs or num_envs,
                               "iterations": ctx.args.iterations or iterations, "epic_interval": 0}
-                    rollout = ROLLOUT_OVERRIDES.get((task, num_envs))
-                    if rollout and not ctx.args.rollout_steps:
-                        fields["rollout_steps"] = rollout
+                    # The task's own rollout (the paper's), whatever the size's default, unless overridden.
+                    rollout = ROLLOUT_OVERRIDES.get((task, num_envs)) or envs.task_config(task).rollout_steps
+                    fields["rollout_steps"] = ctx.args.rollout_steps or rollout
                     spec = RunSpec(task, "gt", seed, tag=f"{preset}_n{fields['num_envs']}", fields=fields)
                     key = (task, fields["num_envs"], preset)
                     cell = cells.setdefault(key, Cell(task, fields["num_envs"], preset, []))

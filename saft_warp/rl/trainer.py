@@ -417,7 +417,10 @@ class Trainer:
         # prints a line per learn() as it broadcasts the parameters: not needed once per iteration.
         with contextlib.redirect_stdout(io.StringIO()) if self.rank.world_size > 1 else contextlib.nullcontext():
             try:
-                self.runner.learn(1)
+                # The first iteration spreads the worlds' episode clocks uniformly (rsl-rl's init_at_random_ep_len,
+                # as Isaac Lab trains): otherwise every world resets at the same step and most rollouts hold no
+                # episode start at all.
+                self.runner.learn(1, init_at_random_ep_len=it == 0)
             except NonFiniteRollout as err:
                 row = self.wrapped.stats.read()
                 counts = [f"{row[k]:.0f} non-finite {what}" for k, what in (
