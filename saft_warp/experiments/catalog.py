@@ -156,8 +156,9 @@ def epic(ctx: Context) -> None:
     header = ["task", "SAFT", "ours before", "ours after", "ours relative reduction", "after + std < before",
               "paper before", "paper after", "paper reduction", "seeds", "states"]
     ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows},
-               "note": "ours: mean ± one standard deviation over seeds; settings (adapter lr, SAFT budget) were "
-                       "chosen on other seeds (results/sweep/)"}, fig, results.markdown_table(header, rows), seeds)
+               "note": "ours: mean ± one standard deviation over seeds; adapter lr per task: "
+                       f"{ctx.adapter_lr_source()}; no setting was chosen on a reported seed"},
+              fig, results.markdown_table(header, rows), seeds)
 
 
 def labels(ctx: Context) -> None:

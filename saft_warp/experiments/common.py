@@ -232,6 +232,12 @@ class Context:
             out.append(spec)
         return out
 
+    def adapter_lr_source(self) -> str:
+        """Where the runs' adapter learning rates come from (for the result files)."""
+        if self._adapter_lrs:
+            return f"a sweep's choice ({self.args.adapter_lrs}): {self._adapter_lrs}"
+        return "the backbone's default (saft_warp.rl.models.ADAPTER_LR; saft-tiny's 1e-4 chosen a priori)"
+
     def _announce(self, spec: RunSpec, cfg: TrainConfig) -> None:
         self._planned = max(self._planned, self._done + 1)
         pretrain = resolve(cfg).pretrain_updates if method(spec.method).pretrains and not cfg.operating_point else 0

@@ -19,8 +19,9 @@ PAPER_BACKBONE = ("ViT-B-16", "laion2b_s34b_b88k")
 #: The paper's adapter learning rate (Adam, ViT-B-16), the default of every backbone without its own entry.
 PAPER_ADAPTER_LR = 1e-6
 #: Adapter learning rates per backbone (the name before any ':tag') and task. saft-tiny is ~20x smaller than
-#: ViT-B-16 and its rewards move little at 1e-6 within a run's budget; its values come from the sweep in
-#: results/sweep/ (``python -m saft_warp.experiments sweep``), run on seeds that are not the reported ones.
+#: ViT-B-16 and its rewards move little at 1e-6 within a run's budget. Its 1e-4 is chosen a priori, on no seed:
+#: the sweep that is to set it per task (``python -m saft_warp.experiments sweep --quick --vlm saft-tiny``, seeds
+#: 100 and 101, which are never reported; results/sweep/) has not completed on a GPU yet.
 ADAPTER_LR: dict[str, dict[str, float]] = {
     tiny.SAFT_TINY: {"cartpole": 1e-4, "mountaincar": 1e-4, "reach": 1e-4, "repose": 1e-4},
 }
@@ -57,7 +58,7 @@ def default_vlm(vlm: str, vlm_checkpoint: str | None = None) -> str:
 #: a priori, not tuned: at 1e-6 its pretraining loss does not fall within the tasks' budgets.
 PRETRAIN_LR: dict[str, float] = {tiny.SAFT_TINY: 1e-4}
 #: SAFT budgets (PPO iterations, one adapter update each) per backbone and task, where they differ from the
-#: experiment size's: saft-tiny's from the sweep in results/sweep/.
+#: experiment size's (none yet: every backbone runs the size's budget).
 SAFT_BUDGET: dict[str, dict[str, int]] = {}
 
 
