@@ -126,6 +126,36 @@ def test_repose_pink_up_fraction_is_the_share_within_0_4_rad():
     assert figures["mean_dtheta"] == pytest.approx(float(env.dtheta().mean()), abs=1e-5)
 
 
+def run_policy(env, policy, steps: int) -> dict:
+    env.reset(seed=0)
+    env.read_success()
+    for _ in range(steps):
+        env.step(policy(env))
+    return env.read_success()
+
+
+def test_the_scripted_experts_do_their_tasks_where_doing_nothing_fails():
+    """The experts are the policy half of the tiny models' evaluation sets, so they must do the task."""
+    cartpole = envs.make("cartpole", 16, device="cpu", image_size=(16, 16))
+    assert cartpole.has_expert
+    assert run_policy(cartpole, lambda e: e.expert_action(), 300)["upright_fraction"] > 0.95
+    assert run_policy(cartpole, lambda e: torch.zeros(16, 1), 300)["upright_fraction"] < 0.5
+
+    car = envs.make("mountaincar", 16, device="cpu", image_size=(16, 16), episode_length=200)
+    assert car.has_expert
+    pumped = run_policy(car, lambda e: e.expert_action(), 200)
+    assert pumped["flag_fraction"] == 1.0 and pumped["steps_to_flag"] < 200
+    assert run_policy(car, lambda e: torch.zeros(16, 1), 200)["flag_fraction"] == 0.0
+
+
+@pytest.mark.parametrize("task", ["reach", "repose"])
+def test_a_task_without_an_expert_says_so_by_name(task):
+    env = envs.make(task, 1, device="cpu", image_size=(16, 16))
+    assert not env.has_expert
+    with pytest.raises(NotImplementedError, match=f"{type(env).__name__} has no scripted expert"):
+        env.expert_action()
+
+
 # -- learning --------------------------------------------------------------------------------------------------
 def test_a_short_cpu_run_on_the_ground_truth_learns_to_balance_the_pole(tmp_path):
     argv = ["--task", "cartpole", "--method", "gt", "--device", "cpu", "--threads", "1", "--iterations", "220",
