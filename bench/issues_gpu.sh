@@ -4,8 +4,8 @@
 # so a phase cut short by its time limit resumes in the next call: finished runs are reused, interrupted ones
 # resumed from their last checkpoint. Each call packs what exists so far into $OUT/results.tgz.
 #   bash bench/issues_gpu.sh SECONDS learn   # experiments gt (every task, 3 seeds) and sweep (saft-tiny's lr)
-#   bash bench/issues_gpu.sh SECONDS saft    # sweep (finished), experiments epic (5 seeds), bench/soak.py
-#   bash bench/issues_gpu.sh SECONDS more    # experiments policy and labels
+#   bash bench/issues_gpu.sh SECONDS saft    # sweep (finished), experiments epic (5 seeds); SOAK=1: bench/soak.py
+#   bash bench/issues_gpu.sh SECONDS more    # bench/concurrency.py, experiments policy and labels
 # DRY=1 runs each phase tiny on the CPU (checks the script here).
 set -u
 left=${1:?seconds left in the call}
@@ -16,9 +16,11 @@ final=${OUT:-/tmp/out}
 mkdir -p "$final"
 if [[ ${DRY:-0} == 1 ]]; then
   size=(--tiny --device cpu); jobs=2; soak=(--device cpu --quick --env-steps 64 --out /tmp/exp/soak.json)
+  concurrency=(--device cpu --quick --out /tmp/exp/concurrency.json)
   python=(python); root=$(cd "$here/.." && pwd)
 else
   size=(--quick --device cuda:0); jobs=${JOBS:-6}; soak=(--device cuda:0 --out /tmp/exp/soak.json)
+  concurrency=(--device cuda:0 --out /tmp/exp/concurrency.json)
   OUT=/tmp/layout bash "$here/gpu_job.sh" > /dev/null 2>&1  # lays the package out under /tmp/src, checks imports
   export PYTHONPATH=/tmp/src${PYTHONPATH:+:$PYTHONPATH}
   python=(python); root=/tmp/src
@@ -58,8 +60,9 @@ case $phase in
     job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}"
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
+    [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
   more)
+    job concurrency "$here/concurrency.py" "${concurrency[@]}"
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
     job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
