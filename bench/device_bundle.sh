@@ -27,7 +27,7 @@ for w in "$wheels"/*.whl; do python3 -m zipfile -e "$w" "$tree/site"; done
 printf 'export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}\n' > "$tree/site/activate"
 if [[ -n $cache_tar ]]; then mkdir -p "$tree/warp-cache" && tar xf "$cache_tar" -C "$tree/warp-cache"; fi
 rm -rf .devwheels/bundle && mkdir -p .devwheels/bundle
-part_mib=${DEVICE_PART_MIB:-52}   # the working tree travels too, within 64 MiB a call
+part_mib=${DEVICE_PART_MIB:-44}   # the working tree (12 MiB) travels too, within 64 MiB a call
 tar cf - -C "$tree" . | xz -T0 -6 | split -b "${part_mib}M" -d - .devwheels/bundle/bundle.tar.xz.
 n=0
 total=$(ls .devwheels/bundle/bundle.tar.xz.* | wc -l)

@@ -3,9 +3,9 @@
 # machine (after the bundle's parts: bench/README.md). Runs live in /tmp/exp (kept between calls on the machine),
 # so a phase cut short by its time limit resumes in the next call: finished runs are reused, interrupted ones
 # resumed from their last checkpoint. Each call packs what exists so far into $OUT/results.tgz.
-#   bash bench/issues_gpu.sh SECONDS learn   # experiments gt (every task, 3 seeds) and sweep (saft-tiny's lr)
-#   bash bench/issues_gpu.sh SECONDS saft    # sweep (finished), experiments epic (5 seeds); SOAK=1: bench/soak.py
-#   bash bench/issues_gpu.sh SECONDS more    # bench/concurrency.py, experiments policy and labels
+#   bash bench/issues_gpu.sh SECONDS learn   # experiments gt (every task, 3 seeds), bench/concurrency.py
+#   bash bench/issues_gpu.sh SECONDS saft    # experiments epic (5 seeds), sweep (saft-tiny's lr); SOAK=1: soak.py
+#   bash bench/issues_gpu.sh SECONDS more    # experiments policy and labels
 # DRY=1 runs each phase tiny on the CPU (checks the script here).
 set -u
 left=${1:?seconds left in the call}
@@ -27,15 +27,15 @@ else
 fi
 export PYTHONUNBUFFERED=1
 common=(--out-dir /tmp/exp --cache-dir /tmp/expcache --jobs "$jobs")
-find_gt_policies() {  # the gt experiment's seed-0 runs at the paper's world counts: the EPIC sets' policy half
+find_gt_policies() {  # the gt experiment's seed-0 runs (paper world count, else 1024): the EPIC sets' policy half
   gt_policies=()
   local pair task n run
-  for pair in cartpole:64 mountaincar:9 reach:1024; do
+  for pair in cartpole:64 cartpole:1024 mountaincar:9 mountaincar:1024 reach:1024; do
     task=${pair%%:*}; n=${pair##*:}
     [[ ${DRY:-0} == 1 ]] && n=4
+    [[ " ${gt_policies[*]} " == *" $task="* ]] && continue
     run=/tmp/exp/gt/runs/${task}_gt_tuned_n${n}_s0
-    [[ -f $run/checkpoint_0.safetensors || -n $(ls "$run"/checkpoint_*.safetensors 2>/dev/null) ]] \
-      && gt_policies+=(--gt-policy "$task=$run")
+    [[ -n $(ls "$run"/checkpoint_*.safetensors 2>/dev/null) ]] && gt_policies+=(--gt-policy "$task=$run")
   done
 }
 
@@ -52,17 +52,16 @@ mkdir -p /tmp/exp
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee /tmp/exp/gpu.txt
 find_gt_policies
 case $phase in
-  learn)
-    job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}"
-    find_gt_policies
-    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" ;;
-  saft)
-    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}"
+  learn)  # GT_WORLDS=1024: only the 1024-world cells (the paper's world counts of CartPole and MountainCar run on a CPU)
+    worlds=(); [[ -n ${GT_WORLDS:-} ]] && worlds=(--worlds "$GT_WORLDS")
+    job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}" "${worlds[@]}"
+    job concurrency "$here/concurrency.py" "${concurrency[@]}" ;;
+  saft)  # epic with the sweep's rates where a sweep finished (else saft_warp.rl.models.ADAPTER_LR), then the sweep
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}"
     [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
   more)
-    job concurrency "$here/concurrency.py" "${concurrency[@]}"
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
     job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;

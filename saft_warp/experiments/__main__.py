@@ -40,6 +40,8 @@ def _check(parser, args) -> None:
         parser.error("--budgets must be non-negative")
     if any(not 0.0 <= b <= 1.0 for b in getattr(args, "betas", None) or []):
         parser.error("--betas must lie in [0, 1]")
+    if any(w < 1 for w in getattr(args, "worlds", None) or []):
+        parser.error("--worlds must be >= 1")
     if args.commit_results:
         if args.out_dir not in (None, COMMITTED_RESULTS):
             parser.error(f"--commit-results writes to {COMMITTED_RESULTS}/; it conflicts with --out-dir {args.out_dir}")

@@ -501,6 +501,11 @@ def _flags_sweep(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lrs", type=float_list, default=None, help="adapter learning rates (default 1e-6,1e-5,1e-4,1e-3)")
 
 
+def _flags_gt(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--worlds", type=int_list, default=None,
+                   help="only the plan's runs at these world counts, comma-separated (default: all of them)")
+
+
 def _flags_labels(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pbrl-iterations", type=int, default=None, help="PbRL run length (default: as SAFT's)")
 
@@ -525,7 +530,8 @@ def _flags_backbones(p: argparse.ArgumentParser) -> None:
 
 
 EXPERIMENTS: dict[str, tuple[Callable[[Context], None], str, Callable | None]] = {
-    "gt": (learning.gt, "PPO on the ground truth: learning curves, success and time to target per task", None),
+    "gt": (learning.gt, "PPO on the ground truth: learning curves, success and time to target per task",
+           _flags_gt),
     "sweep": (learning.sweep, "the adapter learning rate per task, on seeds that are not reported", _flags_sweep),
     "policy": (policy, "learning curves of gt, base, gbr and SAFT over seeds", None),
     "epic": (epic, "EPIC distance before and after SAFT (the paper's protocol)", None),

@@ -49,7 +49,9 @@ def _plan(ctx: Context, tasks: list[str], seeds: list[int]) -> list[tuple[RunSpe
     out, cells = [], {}
     for task in tasks:
         for k, (num_envs, iterations) in enumerate(PLANS[size].get(task) or PLANS["quick"][task]):  # cpu: quick's
-            for preset in ("tuned", "paper") if k == 0 else ("tuned",):
+            if ctx.args.worlds and num_envs not in ctx.args.worlds:
+                continue
+            for preset in ("tuned", "paper") if k == 0 else ("tuned",):  # paper: at the plan's first count
                 for seed in seeds if preset == "tuned" else seeds[:1]:
                     fields = {"ppo": preset, "num_envs": ctx.args.num_envs or num_envs,
                               "iterations": ctx.args.iterations or iterations, "epic_interval": 0}
@@ -132,6 +134,9 @@ def gt(ctx: Context) -> None:
     tasks = ctx.tasks(["cartpole", "mountaincar"], list(PLANS["quick"]), list(PLANS["full"]), list(PLANS["cpu"]))
     seeds = ctx.seeds(3)
     plan = _plan(ctx, tasks, seeds)
+    if not plan:
+        raise ValueError(f"--worlds {ctx.args.worlds}: no run of the {size} plan has these world counts "
+                         f"({ {t: [n for n, _ in PLANS[size].get(t) or PLANS['quick'][t]] for t in tasks} })")
     done = ctx.train_all([spec for spec, _ in plan])
     cells: list[Cell] = []
     records = []
