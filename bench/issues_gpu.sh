@@ -53,7 +53,9 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee
 find_gt_policies
 case $phase in
   learn)  # GT_WORLDS=1024: only the 1024-world cells (the paper's world counts of CartPole and MountainCar run on a CPU)
+    # GT_TASKS=reach,repose: only those tasks
     worlds=(); [[ -n ${GT_WORLDS:-} ]] && worlds=(--worlds "$GT_WORLDS")
+    [[ -n ${GT_TASKS:-} ]] && worlds+=(--tasks "$GT_TASKS")
     job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}" "${worlds[@]}"
     job concurrency "$here/concurrency.py" "${concurrency[@]}" ;;
   saft)  # epic with the sweep's rates where a sweep finished (else saft_warp.rl.models.ADAPTER_LR), then the sweep
@@ -67,5 +69,7 @@ case $phase in
     job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
-# Everything but the run folders (and their checkpoints) comes back in one file.
-tar -C /tmp/exp --exclude='runs' --exclude='cache' -czf "$final/results.tgz" . && ls -la "$final"
+# Everything but checkpoints, TensorBoard files and caches comes back in one file: the runs' progress.csv and
+# config.json too, so that a phase cut short still brings back the curves it has.
+tar -C /tmp/exp --exclude='*.safetensors' --exclude='events.out.tfevents*' --exclude='cache' --exclude='*.lock' \
+  -czf "$final/results.tgz" . && ls -la "$final"
