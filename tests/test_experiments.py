@@ -8,11 +8,13 @@ import csv
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import imageio.v2 as imageio
 import torch
 import pytest
 
+from saft_warp.experiments import learning
 from saft_warp.experiments.__main__ import main as experiments_main
 from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
 
@@ -123,6 +125,18 @@ def test_finished_runs_are_reused(out, cache, capsys):
     assert text.count("reusing") == 4  # the operating point, then base, averaging and saft-cal from it
 
 
+def test_gt_worlds_keeps_only_the_plans_runs_at_those_counts():
+    ctx = SimpleNamespace(size_name="quick", args=SimpleNamespace(worlds=[1024], num_envs=None, iterations=None,
+                                                                   rollout_steps=None))
+    plan = learning._plan(ctx, ["cartpole", "reach"], [0, 1])
+    # CartPole's 64-world cell (and its paper run) is left out; Reach's only count is 1024, with its paper run.
+    assert {(s.task, s.fields["num_envs"], s.fields["ppo"], s.seed) for s, _ in plan} == {
+        ("cartpole", 1024, "tuned", 0), ("cartpole", 1024, "tuned", 1),
+        ("reach", 1024, "tuned", 0), ("reach", 1024, "tuned", 1), ("reach", 1024, "paper", 0)}
+    ctx.args.worlds = None
+    assert len(learning._plan(ctx, ["cartpole"], [0, 1])) == 2 + 1 + 2
+
+
 def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
     curve = {"gt_reward": [-1.0, -5.0, -4.0, -2.0, -1.5, -1.0, -0.5, -0.8, -0.7, -0.6],
              "queries": [10.0 * (i + 1) for i in range(10)]}
@@ -148,6 +162,8 @@ def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
     (["policy", "--device", "cuda:0"], "CUDA is not available"),
     (["epic", "--tiny", "--device", "cpu", "--gt-policy", "/nonexistent.pt"], "needs exactly one --tasks"),
     (["epic", "--tiny", "--device", "cpu", "--gt-policy", "cartpole=/nonexistent.pt"], "no such file"),
+    (["gt", "--tiny", "--device", "cpu", "--worlds", "0"], "--worlds must be >= 1"),
+    (["gt", "--tiny", "--device", "cpu", "--worlds", "7"], "no run of the tiny plan has these world counts"),
 ])
 def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
     with pytest.raises(SystemExit) as exit_info:
