@@ -44,9 +44,9 @@ def build(device: str, seed: int):
     return model
 
 
-def frames(args, device: torch.device, runs: int, count: int) -> torch.Tensor:
-    size = 64  # saft-tiny's input
-    return torch.randn(runs, count, 3, size, size, device=device)
+def frames(device: torch.device, runs: int, count: int) -> torch.Tensor:
+    """Random normalised frames (runs, count, 3, 64, 64): saft-tiny's input size."""
+    return torch.randn(runs, count, 3, 64, 64, device=device)
 
 
 def sync(device: torch.device) -> None:
@@ -56,8 +56,8 @@ def sync(device: torch.device) -> None:
 
 def run_iterations(model, optimizer, args, device: torch.device, iterations: int) -> None:
     """``iterations`` of one run through the project's own reward path (fused no-grad path, peft training path)."""
-    score = frames(args, device, 1, args.worlds)[0]
-    train = frames(args, device, 1, args.batch)[0]
+    score = frames(device, 1, args.worlds)[0]
+    train = frames(device, 1, args.batch)[0]
     for _ in range(iterations):
         for _ in range(args.steps):
             model.reward(score)
@@ -170,7 +170,7 @@ class Batched:
 def batched(args, device: torch.device, runs: int) -> tuple[float, float]:
     """(run-iterations per second, largest reward difference to the unbatched forward) of ``runs`` batched."""
     b = Batched(str(device), runs)
-    score, train = frames(args, device, runs, args.worlds), frames(args, device, runs, args.batch)
+    score, train = frames(device, runs, args.worlds), frames(device, runs, args.batch)
     error = b.check(score)
     b.iterations(args, score, train, 1)
     sync(device)
