@@ -59,9 +59,12 @@ case $phase in
     job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}" "${worlds[@]}"
     job concurrency "$here/concurrency.py" "${concurrency[@]}" ;;
   saft)  # epic with the sweep's rates where a sweep finished (else saft_warp.rl.models.ADAPTER_LR), then the sweep
+    # SAFT_TASKS=reach,repose: only those tasks; CONCURRENCY=1: bench/concurrency.py first (a short one)
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
-    job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}"
+    tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
+    [[ ${CONCURRENCY:-0} == 1 ]] && job concurrency "$here/concurrency.py" "${concurrency[@]}" --runs 1,4,8 --iterations 5 --timeout 90
+    job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
     [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
   more)
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)

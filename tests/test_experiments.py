@@ -137,6 +137,38 @@ def test_gt_worlds_keeps_only_the_plans_runs_at_those_counts():
     assert len(learning._plan(ctx, ["cartpole"], [0, 1])) == 2 + 1 + 2
 
 
+def test_gt_report_only_builds_the_table_from_run_folders_and_marks_a_run_cut_short(tmp_path):
+    # A run brought back from a GPU call cut short: config.json and 2 of its 3 iterations, no checkpoint.
+    run = tmp_path / "gt" / "runs" / "cartpole_gt_tuned_n4_s0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"task": "cartpole", "iterations": 3, "num_envs": 4, "ppo": "tuned"}))
+    with (run / "progress.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "env_steps", "gt_reward", "upright_fraction", "env_steps_per_s", "iteration_s"])
+        w.writerow([0, 16, -50.0, 0.5, 100.0, 2.0])
+        w.writerow([1, 32, -1.0, 0.97, 120.0, 3.0])
+    (tmp_path / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 81559 MiB\n")
+    argv = ["gt", "--tiny", "--device", "cpu", "--tasks", "cartpole", "--report-only", "--out-dir", str(tmp_path)]
+    assert experiments_main(argv) == 0
+    data = json.loads((tmp_path / "gt" / "gt.json").read_text())
+    # Only the folder that exists is reported (the paper-preset run was never trained), with the GPU it ran on.
+    assert data["report_only"] and data["gpu"] == "NVIDIA H100 80GB HBM3, 81559 MiB" and data["reported_on"] == "cpu"
+    [row] = data["table"]["rows"]
+    [cell] = data["cells"]
+    assert row[:4] == ["cartpole", "tuned", 4, "2 of 3 (cut short)"]
+    # Final success: the last 10 % of 2 iterations is the last one; the target 0.95 is first met at iteration 1,
+    # after 2 + 3 s of training and 32 env-steps.
+    assert cell["final_success"] == [0.97] and cell["seeds_meeting_target"] == 1
+    assert cell["time_to_target_s"] == [5.0] and cell["env_steps_to_target"] == [32.0]
+    assert "trained on NVIDIA H100" in (tmp_path / "gt" / "gt.md").read_text()
+
+
+def test_gt_report_only_without_run_folders_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        experiments_main(["gt", "--tiny", "--device", "cpu", "--report-only", "--out-dir", str(tmp_path)])
+    assert exit_info.value.code == 2 and "no run folder of the plan" in capsys.readouterr().err
+
+
 def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
     curve = {"gt_reward": [-1.0, -5.0, -4.0, -2.0, -1.5, -1.0, -0.5, -0.8, -0.7, -0.6],
              "queries": [10.0 * (i + 1) for i in range(10)]}

@@ -504,6 +504,13 @@ def _flags_sweep(p: argparse.ArgumentParser) -> None:
 def _flags_gt(p: argparse.ArgumentParser) -> None:
     p.add_argument("--worlds", type=int_list, default=None,
                    help="only the plan's runs at these world counts, comma-separated (default: all of them)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: the table and figure from the run folders already under OUT_DIR/gt/runs "
+                        "(their progress.csv and config.json, e.g. brought back from a GPU call cut short); a run "
+                        "cut short counts with the iterations it has, and the table says so")
+    p.add_argument("--trained-on", default=None, metavar="GPU",
+                   help="with --report-only: the hardware the runs trained on (default: OUT_DIR/gpu.txt's first "
+                        "line, as bench/issues_gpu.sh writes it)")
 
 
 def _flags_labels(p: argparse.ArgumentParser) -> None:

@@ -308,6 +308,9 @@ class Context:
     def write(self, payload: dict, figure: Any, table: str, seeds: list[int]) -> dict[str, Path]:
         """NAME.json (every number + provenance), NAME.png, NAME.md (table + provenance), all atomic."""
         prov = results.provenance(self.device, seeds, self.started, self.args.prog, self.args.argv)
+        if "gpu" in payload:  # runs made elsewhere (gt --report-only): their hardware, not this machine's
+            payload = {**payload, "reported_on": prov["gpu"]}
+            prov["gpu"] = payload["gpu"]
         eval_sets = {t: {"path": es.path, "states": len(es), "gt_policy": es.meta.get("gt_policy"),
                          "config": es.meta.get("config")} for t, es in self._eval_sets.items()}
         full = {"experiment": self.name, "size": self.size_name, "reward_model": self.vlm, **prov,

@@ -11,12 +11,14 @@ the final success, the time to the task's target and the env-steps/s.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from saft_warp import envs
-from saft_warp.eval import results
+from saft_warp.eval import results, runs
 from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, run_record, saft_method, tail_mean
 
 #: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
@@ -74,6 +76,16 @@ def time_to_target(task_cfg: Any, c: dict) -> tuple[float, float]:
     return math.nan, math.nan
 
 
+def _iterations(cell: Cell) -> str:
+    """'120', or '149 of 200 (cut short)' when a member has fewer iterations than it was planned to run."""
+    done = [len(r.rows) for _, r in cell.members]
+    planned = [int(r.config["iterations"]) for _, r in cell.members]
+    if all(d == p for d, p in zip(done, planned)):
+        return "/".join(sorted({str(p) for p in planned}))
+    return f"{min(done)}-{max(done)} of {max(planned)} (cut short)" if min(done) != max(done) else \
+        f"{done[0]} of {max(planned)} (cut short)"
+
+
 def _cell_row(cell: Cell) -> tuple[list, dict]:
     task_cfg = envs.task_config(cell.task)
     metric = task_cfg.success_metric
@@ -88,7 +100,7 @@ def _cell_row(cell: Cell) -> tuple[list, dict]:
         rewards.append(tail_mean(c["gt_reward"]))
     met = [math.isfinite(f) and task_cfg.solved(f) for f in finals]
     reached = all(math.isfinite(w) for w in walls)
-    row = [cell.task, cell.preset, cell.num_envs, f"{metric} {'>=' if task_cfg.success_above else '<='} "
+    row = [cell.task, cell.preset, cell.num_envs, _iterations(cell), f"{metric} {'>=' if task_cfg.success_above else '<='} "
            f"{task_cfg.success_target:g}", pm(finals, 3), f"{sum(met)}/{len(met)}",
            pm(walls, 3) if reached else f"not reached by {len(walls) - sum(map(math.isfinite, walls))} seed(s)",
            pm(steps, 3) if reached else "-", pm(speeds, 3), pm(rewards, 3), len(cell.members)]
@@ -96,7 +108,8 @@ def _cell_row(cell: Cell) -> tuple[list, dict]:
                "target": task_cfg.success_target, "target_above": task_cfg.success_above,
                "final_success": finals, "final_success_mean_std": mean_std(finals), "seeds_meeting_target": sum(met),
                "time_to_target_s": walls, "env_steps_to_target": steps, "env_steps_per_s": speeds,
-               "final_gt_reward": rewards}
+               "final_gt_reward": rewards, "iterations_run": [len(r.rows) for _, r in cell.members],
+               "iterations_planned": [int(r.config["iterations"]) for _, r in cell.members]}
     return row, summary
 
 
@@ -137,20 +150,51 @@ def gt(ctx: Context) -> None:
     if not plan:
         raise ValueError(f"--worlds {ctx.args.worlds}: no run of the {size} plan has these world counts "
                          f"({ {t: [n for n, _ in PLANS[size].get(t) or PLANS['quick'][t]] for t in tasks} })")
-    done = ctx.train_all([spec for spec, _ in plan])
+    report_only = getattr(ctx.args, "report_only", False)
+    if report_only:
+        plan = [(spec, cell) for spec, cell in plan if (ctx.runs_dir / spec.name / "progress.csv").exists()]
+        if not plan:
+            raise FileNotFoundError(f"--report-only: no run folder of the plan under {ctx.runs_dir}")
+        done = [_read_run(ctx.runs_dir / spec.name) for spec, _ in plan]
+    else:
+        done = ctx.train_all([spec for spec, _ in plan])
     cells: list[Cell] = []
     records = []
     for (spec, cell), result in zip(plan, done):
+        if not result.rows:
+            continue
         cell.members.append((spec, result))
         if cell not in cells:
             cells.append(cell)
         records.append(run_record(spec, result))
-    header = ["task", "PPO", "worlds", "target", "final success (last 10 %)", "seeds at target",
+    header = ["task", "PPO", "worlds", "iterations", "target", "final success (last 10 %)", "seeds at target",
               "time to target [s]", "env-steps to target", "env-steps/s", "final gt reward / step", "seeds"]
     rows, summaries = zip(*(_cell_row(c) for c in cells))
     table = results.markdown_table(header, list(rows))
-    ctx.write({"tasks": tasks, "size": size, "runs": records, "cells": list(summaries),
-               "table": {"header": header, "rows": list(rows)}}, _figure(cells), table, seeds)
+    payload = {"tasks": tasks, "size": size, "runs": records, "cells": list(summaries),
+               "table": {"header": header, "rows": list(rows)}}
+    if report_only:  # the numbers are the runs'; only the table was made here
+        payload.update(report_only=True, gpu=_trained_on(ctx),
+                       note="made with --report-only from the run folders' progress.csv; wall_clock_s is the "
+                            "report's, the runs' own wall-clock is in the time-to-target column")
+        table += ("\nMade with `--report-only` from the run folders (trained on "
+                  f"{payload['gpu']}); a run cut short counts with the iterations it has.\n")
+    ctx.write(payload, _figure(cells), table, seeds)
+
+
+def _read_run(run_dir: Path) -> runs.RunResult:
+    """A run folder as it is (config.json and progress.csv; no checkpoint needed), trained nothing."""
+    config = json.loads((run_dir / "config.json").read_text())
+    return runs.RunResult(run_dir, config, runs.read_progress(run_dir), run_dir / "none", None, 0.0, True)
+
+
+def _trained_on(ctx: Context) -> str:
+    if ctx.args.trained_on:
+        return ctx.args.trained_on
+    note = Path(ctx.args.out_dir) / "gpu.txt"
+    if note.exists() and note.read_text().strip():
+        return note.read_text().strip().splitlines()[0]
+    return "unknown (no --trained-on and no gpu.txt)"
 
 
 #: Adapter learning rates the sweep tries, and the seeds it runs on: not the reported ones (0-4).
