@@ -14,6 +14,7 @@ import imageio.v2 as imageio
 import torch
 import pytest
 
+from saft_warp import envs
 from saft_warp.experiments import learning
 from saft_warp.experiments.__main__ import main as experiments_main
 from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
@@ -65,6 +66,21 @@ def test_smoke_run_writes_json_png_and_markdown(name, out, cache):
         for key in ("epic_before", "epic_after"):
             if key in run:
                 assert 0.0 <= run[key]["epic"] <= 1.0
+    # The curve experiments' tables give each method's final success metric, read here from progress.csv.
+    header = data["table"]["header"]
+    checked = 0
+    if name != "gt" and "seeds at target" in header:
+        for row in data["table"]["rows"]:
+            members = [r for r in data["runs"] if r["task"] == row[0] and r["method"] == row[1]]
+            if len(members) != 1:
+                continue
+            metric = envs.task_config(row[0]).success_metric
+            with (Path(members[0]["run_dir"]) / "progress.csv").open() as f:
+                last = float(list(csv.DictReader(f))[-1][metric])
+            shown = row[header.index("final success (last 10 %)")]
+            assert shown.split()[0] == metric and float(shown.split()[1]) == pytest.approx(last, rel=1e-2, abs=1e-3)
+            checked += 1
+    assert checked or name not in ("policy", "averaging")
     image = imageio.imread(folder / f"{name}.png")
     assert image.ndim == 3 and min(image.shape[:2]) > 100
     text = (folder / f"{name}.md").read_text()

@@ -76,6 +76,7 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
                              constrained_layout=True)
     for ax, success_ax, task in zip(grid[0], grid[1], tasks):
         groups = {}
+        task_cfg = envs.task_config(task)
         for method in methods_of(task):
             members = grouped[(task, method)]
             groups[METHOD_LABELS.get(method, method)] = [r for _, r in members]
@@ -88,14 +89,18 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
                 records.append(run_record(spec, r, **extra))
                 finals.append(final(r)["final_gt_reward"])
             returns = [final(r)["final_gt_return"] for _, r in members]
-            row = [task, method, pm(finals), pm(returns), len(members)]
+            success = [tail_mean(curve(r).get(task_cfg.success_metric, [])) for _, r in members]
+            solved = sum(math.isfinite(v) and task_cfg.solved(v) for v in success)
+            row = [task, method, f"{task_cfg.success_metric} {pm(success, 3)}", f"{solved}/{len(success)}",
+                   pm(finals), pm(returns), len(members)]
             if with_epic:
-                row.insert(4, pm(epics) if epics else "-")
+                row.insert(6, pm(epics) if epics else "-")
             rows.append(row)
         plot_curves(ax, groups, title=f"{task}")
         plot_curves(success_ax, groups, key=envs.task_config(task).success_metric, title=f"{task}: success")
     fig.suptitle(title)
-    header = ["task", "method", "final gt reward / step", "final gt return"]
+    header = ["task", "method", "final success (last 10 %)", "seeds at target", "final gt reward / step",
+              "final gt return"]
     if with_epic:
         header.append("EPIC after")
     header.append("seeds")
