@@ -262,6 +262,23 @@ def test_landscape_grid_places_the_goal_and_matches_the_reach_reward():
     assert float(result["gt"][2, 2]) == pytest.approx(0.1, abs=1e-5)  # the centre: on the goal
 
 
+def test_pole_profile_scores_the_pole_at_rest_and_summarises_it_by_formula():
+    model = runs.RewardModelPool(DEVICE).get("cartpole", "tiny-random")
+    scorer = sets.StateScorer.for_model("cartpole", model, batch=5)
+    states, angles = landscape.pole_states(scorer, 9)
+    torch.testing.assert_close(angles, torch.tensor([-180.0, -135, -90, -45, 0, 45, 90, 135, 180]).deg2rad())
+    assert torch.equal(states[:, 1], angles) and not states[:, [0, 2, 3]].any()  # cart centred, all at rest
+    result = landscape.pole_profile({"base": lambda: model}, scorer, 9)
+    r = scorer.rewards(model, states).float().cpu()
+    torch.testing.assert_close(result["base"], r)
+    # Upright band: only 0 deg lies within 12 deg of upright on this grid.
+    assert result["upright_margin"]["base"] == pytest.approx(float(r[4] - torch.cat([r[:4], r[5:]]).mean()), abs=1e-6)
+    assert result["asymmetry"]["base"] == pytest.approx(float(sum(abs(r[i] - r[8 - i]) for i in range(9)) / 9), abs=1e-6)
+    assert result["upright_argmax"]["base"] == pytest.approx(float(angles[int(r.argmax())]))
+    with pytest.raises(ValueError, match="cartpole only"):
+        landscape.pole_states(sets.StateScorer.for_model("reach", runs.RewardModelPool(DEVICE).get("reach", "tiny-random"), 4), 9)
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # The command line
 # ------------------------------------------------------------------------------------------------------------------
@@ -306,12 +323,23 @@ def test_cli_landscape_writes_the_figure(shared, saft_run, tmp_path):
     assert set(data["rewards"]) == {"before", "after"} and data["before"].endswith("checkpoint_0.safetensors")
 
 
+def test_cli_cartpole_landscape_is_the_pole_profile_before_and_after(shared, saft_run, tmp_path):
+    argv = ["landscape", "--task", "cartpole", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path),
+            "--cache-dir", str(shared / "cache"), "--after", str(saft_run.run_dir)]
+    assert eval_cli.main(argv) == 0
+    data = json.loads((tmp_path / "landscape" / "landscape_cartpole.json").read_text())
+    assert data["points"] == 9 and len(data["angle"]) == 9 and set(data["rewards"]) == {"before", "after"}
+    assert data["before"].endswith("checkpoint_0.safetensors")  # the run's operating point
+    assert set(data["upright_margin"]) == set(data["asymmetry"]) == {"before", "after"}
+    assert (tmp_path / "landscape" / "landscape_cartpole.png").stat().st_size > 0
+
+
 @pytest.mark.parametrize("argv,message", [
     (["epic", "--task", "pendulum"], "invalid choice: 'pendulum'"),
     (["epic", "--task", "cartpole", "--adapter", "/nonexistent/adapter"], "no such file"),
     (["epic", "--task", "cartpole", "--random-states", "-1"], "--random-states must be >= 0"),
     (["epic", "--task", "cartpole", "--device", "tpu"], "--device must be"),
-    (["landscape", "--task", "cartpole"], "reach only"),
+    (["landscape", "--task", "mountaincar"], "defined for reach and cartpole"),
     (["epic"], "--task"),
 ])
 def test_cli_misuse_is_one_line_with_status_2(argv, message, capsys):

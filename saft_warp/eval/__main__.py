@@ -1,7 +1,7 @@
 """The evaluation command line.
 
     python -m saft_warp.eval epic --task cartpole --vlm ViT-B-16 [--adapter PATH] [--gt-policy PATH]
-    python -m saft_warp.eval landscape --task reach [--before PATH] [--after PATH]
+    python -m saft_warp.eval landscape --task reach|cartpole [--before PATH] [--after PATH]
 
 ``epic``: the EPIC distance of a reward model (the base model, or with the adapters of ``--adapter``: a saved
 adapter folder, a training checkpoint or a run folder) to the ground truth, with the paper's protocol: 2,000
@@ -13,6 +13,9 @@ evaluation set is cached (``--cache-dir``, default ``OUT_DIR/eval/cache``) and r
 ``landscape``: Reach's reward over the end effector's xy offset from the goal, before and after SAFT, beside the
 ground truth, as one PNG (``OUT_DIR/landscape/landscape_reach.png``, numbers in the JSON beside it). Without
 ``--after`` a SAFT run (saft-cal) of the main job is trained first; before = its pretrained checkpoint_0.
+``landscape --task cartpole``: the reward over the pole angle (cart centred, at rest), before and after SAFT, with
+each model's upright margin (mean reward within 12 degrees of upright minus outside) and left-right asymmetry
+(``landscape_cartpole.png`` and ``.json``); the ground truth, -omega^2, is 0 at rest at every angle.
 
 ``--tiny``: the tiny-random model and minute-sized sets and runs (CPU smoke); ``--quick``: one-GPU sizes.
 Misuse exits with status 2 and a one-line message.
@@ -26,6 +29,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import warp as wp
 
@@ -66,12 +70,15 @@ def build_parser() -> argparse.ArgumentParser:
     epic.add_argument("--horizon", type=int, default=None, help="steps per half (default: one episode)")
     epic.add_argument("--name", default=None, help="result file name (default: epic_<task>)")
     _common(epic)
-    land = sub.add_parser("landscape", help="Reach's reward over end-effector xy, before/after SAFT (Figure 7)")
-    land.add_argument("--task", default="reach", help="reach (the only task with an end-effector plane)")
+    land = sub.add_parser("landscape", help="Reach's reward over end-effector xy (Figure 7), or CartPole's over the "
+                                            "pole angle, before/after SAFT")
+    land.add_argument("--task", default="reach", help="reach (end-effector xy around the goal) or cartpole (the pole "
+                                                      "angle, at rest)")
     land.add_argument("--before", default=None, help="reward model before SAFT: training checkpoint, run folder "
                                                      "or adapter folder (default: --after's checkpoint_0)")
     land.add_argument("--after", default=None, help="reward model after SAFT (default: train a saft-cal run)")
-    land.add_argument("--grid", type=int, default=None, help="points per axis (41; 9 with --tiny)")
+    land.add_argument("--grid", type=int, default=None, help="points per axis (Reach 41, CartPole's angles 73; 9 "
+                                                             "with --tiny)")
     land.add_argument("--extent", type=float, default=0.3, help="half-width of the offset grid [m]")
     _common(land)
     return parser
@@ -98,8 +105,9 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     out = Path(args.out_dir)
     if out.exists() and not out.is_dir():
         parser.error(f"--out-dir {args.out_dir} is a file, not a folder")
-    if args.command == "landscape" and args.task != "reach":
-        parser.error(f"the landscape is defined for reach only (end-effector xy around the goal), not {args.task}")
+    if args.command == "landscape" and args.task not in LANDSCAPE_TASKS:
+        parser.error(f"the landscape is defined for {' and '.join(LANDSCAPE_TASKS)} (end-effector xy around the goal; "
+                     f"the pole angle), not {args.task}")
     try:
         devices.check(args.device)
     except ValueError as err:
@@ -161,19 +169,24 @@ def run_epic(args: argparse.Namespace) -> dict:
     return payload
 
 
+#: Tasks with a landscape: Reach's end-effector grid, CartPole's pole angle.
+LANDSCAPE_TASKS = ("reach", "cartpole")
+
+
 def run_landscape(args: argparse.Namespace) -> dict:
     started = time.time()
-    size = runs.size_named(_size(args)).for_task("reach")
+    task = args.task
+    size = runs.size_named(_size(args)).for_task(task)
     pool = runs.RewardModelPool(args.device)
     vlm = _vlm_name(args)
     before, after = args.before, args.after
     if after is None:
-        cfg = runs.train_config("reach", "saft-cal", size, args.seed, args.device,
-                                Path(args.cache_dir) / "landscape_runs", f"reach_saft-cal_s{args.seed}",
+        cfg = runs.train_config(task, "saft-cal", size, args.seed, args.device,
+                                Path(args.cache_dir) / "landscape_runs", f"{task}_saft-cal_s{args.seed}",
                                 vlm=args.vlm, vlm_checkpoint=args.vlm_checkpoint)
-        print(f"no --after given: training a Reach saft-cal run with the main job ({cfg.iterations} iterations)",
+        print(f"no --after given: training a {task} saft-cal run with the main job ({cfg.iterations} iterations)",
               flush=True)
-        run = runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label="reach")
+        run = runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label=task)
         after, before = run.final_checkpoint, before or run.pretrained_checkpoint
     elif before is None and Path(after).is_dir() and checkpoints.file_of(Path(after), 0).is_file():
         before = checkpoints.file_of(Path(after), 0)  # a run folder: its operating point, after pretraining
@@ -181,11 +194,15 @@ def run_landscape(args: argparse.Namespace) -> dict:
 
     def load_before():  # models of one backbone share the pool's instance: each is loaded when it is scored
         if before is None:
-            return pool.get("reach", vlm, args.vlm_checkpoint, args.alpha)
-        return pool.from_path(before, "reach", vlm, args.vlm_checkpoint, args.alpha)
+            return pool.get(task, vlm, args.vlm_checkpoint, args.alpha)
+        return pool.from_path(before, task, vlm, args.vlm_checkpoint, args.alpha)
 
     def load_after():
-        return pool.from_path(after, "reach", vlm, args.vlm_checkpoint, args.alpha)
+        return pool.from_path(after, task, vlm, args.vlm_checkpoint, args.alpha)
+
+    if task == "cartpole":
+        return _pole_profile(args, started, before, after, titles, {"before": load_before, "after": load_after},
+                             args.batch or size.scorer_batch)
 
     lcfg = landscape.LandscapeConfig(grid=args.grid or (9 if args.tiny else 41), extent=args.extent)
     scorer = sets.StateScorer.for_model("reach", load_after(), args.batch or size.scorer_batch)
@@ -199,6 +216,24 @@ def run_landscape(args: argparse.Namespace) -> dict:
     results.write_json(out / "landscape_reach.json", payload)
     print("landscape: Pearson with the ground truth " + ", ".join(f"{titles[k]} {v:+.3f}"
                                                                    for k, v in result["pearson"].items()), flush=True)
+    print(f"wrote {png}", flush=True)
+    return payload
+
+
+def _pole_profile(args: argparse.Namespace, started: float, before: Any, after: Any, titles: dict[str, str],
+                  loaders: dict[str, Any], batch: int) -> dict:
+    scorer = sets.StateScorer.for_model("cartpole", loaders["after"](), batch)
+    points = args.grid or (9 if args.tiny else 73)
+    result = landscape.pole_profile(loaders, scorer, points)
+    out = Path(args.out_dir) / "landscape"
+    png = results.write_png(out / "landscape_cartpole.png", landscape.pole_figure(result, titles))
+    payload = {"task": "cartpole", "before": before, "after": after, "titles": titles, "points": points,
+               "angle": result["angle"], "rewards": {k: result[k] for k in titles},
+               **{key: result[key] for key in ("upright_margin", "asymmetry", "upright_argmax")},
+               **results.provenance(args.device, [args.seed], started, args.prog, args.argv)}
+    results.write_json(out / "landscape_cartpole.json", payload)
+    print("pole profile: " + "; ".join(f"{titles[k]}: upright margin {result['upright_margin'][k]:+.4f}, "
+                                       f"asymmetry {result['asymmetry'][k]:.4f}" for k in titles), flush=True)
     print(f"wrote {png}", flush=True)
     return payload
 

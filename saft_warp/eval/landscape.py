@@ -1,5 +1,6 @@
-"""Reach's reward landscape (the paper's Figure 7): the reward over the end effector's xy offset from the goal,
-before and after SAFT, beside the ground truth.
+"""Reward landscapes. Reach's (the paper's Figure 7): the reward over the end effector's xy offset from the goal,
+before and after SAFT, beside the ground truth. CartPole's pole profile: the reward over the pole angle, cart
+centred and everything at rest, before and after SAFT.
 
 The arm stands in its default pose and the goal is moved instead: Reach's camera follows the end effector and
 never turns, so an end effector at offset (dx, dy) from the goal shows exactly the image of a goal at
@@ -100,4 +101,60 @@ def figure(result: dict, titles: dict[str, str]) -> Any:
         fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
     axes[0].set_ylabel("end effector y - goal y [m]")
     fig.suptitle("Reach: reward over the end effector's offset from the goal")
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CartPole: the reward over the pole angle
+# ----------------------------------------------------------------------------------------------------------------
+#: Half-width of the upright band [rad]: the success metric's 12 degrees.
+UPRIGHT_BAND = math.radians(12.0)
+
+
+def pole_states(scorer: StateScorer, points: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P, 4) CartPole states (cart at 0, pole at angle theta, at rest) and their (P,) angles, theta from -pi to pi
+    in ``points`` even steps (an odd count holds 0, upright)."""
+    if scorer.task != "cartpole":
+        raise ValueError(f"the pole profile is defined for cartpole only, not {scorer.task}")
+    if points < 3:
+        raise ValueError(f"the pole profile needs at least 3 angles, got {points}")
+    angles = torch.linspace(-math.pi, math.pi, points)
+    states = torch.zeros((points, scorer.env.state_dim), dtype=torch.float32)
+    states[:, 1] = angles
+    return states, angles
+
+
+def pole_profile(loaders: dict[str, Callable[[], Any]], scorer: StateScorer, points: int) -> dict:
+    """Each model's reward over the pole angle, and what it says about the task: {"angle": (P,), name: (P,),
+    "upright_margin": {name: mean reward in the upright band minus mean reward outside it}, "asymmetry": {name:
+    mean |r(theta) - r(-theta)|, what CAL's horizontal flip asks to vanish}, "upright_argmax": {name: the angle of
+    the highest reward}}. The ground truth (-omega^2) is 0 at every angle at rest, so it has no column."""
+    states, angles = pole_states(scorer, points)
+    upright = angles.abs() <= UPRIGHT_BAND
+    out: dict[str, Any] = {"angle": angles, "upright_margin": {}, "asymmetry": {}, "upright_argmax": {}}
+    for name, load in loaders.items():
+        values = scorer.rewards(load(), states).float().cpu()
+        out[name] = values
+        out["upright_margin"][name] = float(values[upright].mean() - values[~upright].mean())
+        out["asymmetry"][name] = float((values - values.flip(0)).abs().mean())
+        out["upright_argmax"][name] = float(angles[int(values.argmax())])
+    return out
+
+
+def pole_figure(result: dict, titles: dict[str, str]) -> Any:
+    """The models' rewards over the pole angle in one panel, the upright band shaded."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    degrees = torch.rad2deg(result["angle"]).numpy()
+    band = math.degrees(UPRIGHT_BAND)
+    ax.axvspan(-band, band, color="grey", alpha=0.15, label="upright (|angle| <= 12 deg)")
+    for key, title in titles.items():
+        ax.plot(degrees, result[key].numpy(), label=f"{title}: upright margin {result['upright_margin'][key]:+.4f}, "
+                                                    f"asymmetry {result['asymmetry'][key]:.4f}")
+    ax.set_xlabel("pole angle [deg] (0 upright, +-180 hanging)")
+    ax.set_ylabel("reward (cosine similarity)")
+    ax.set_xticks(range(-180, 181, 45))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle("CartPole: reward over the pole angle, cart centred, at rest")
     return fig
