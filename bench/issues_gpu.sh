@@ -26,7 +26,7 @@ else
   python=(python); root=/tmp/src
 fi
 export PYTHONUNBUFFERED=1
-common=(--out-dir /tmp/exp --cache-dir /tmp/expcache --jobs "$jobs")
+common=(--out-dir /tmp/exp --cache-dir /tmp/exp/cache --jobs "$jobs")  # the cache moves with the runs
 find_gt_policies() {  # the gt experiment's seed-0 runs (paper world count, else 1024): the EPIC sets' policy half
   gt_policies=()
   local pair task n run
@@ -48,7 +48,12 @@ job() {  # NAME ARGS...: one experiment or benchmark under what time is left, it
   (cd "$root" && timeout "$limit" "${python[@]}" "$@") > "/tmp/exp/$name.log" 2>&1
   echo "rc=$? after $(( $(date +%s) - start ))s"; tail -n 12 "/tmp/exp/$name.log"
 }
-mkdir -p /tmp/exp
+# A lent machine can still hold an earlier session's /tmp/exp: runs of other code must not be reused or resumed.
+code=$(cd "$here/.." && find saft_warp kernels -name '*.py' | LC_ALL=C sort | xargs cat | sha1sum | cut -c1-16)
+if [[ -d /tmp/exp && $(cat /tmp/exp/code.sha1 2>/dev/null) != "$code" ]]; then
+  echo "/tmp/exp holds runs of other code: moved to /tmp/exp.old.$(date +%s)"; mv /tmp/exp "/tmp/exp.old.$(date +%s)"
+fi
+mkdir -p /tmp/exp && echo "$code" > /tmp/exp/code.sha1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee /tmp/exp/gpu.txt
 find_gt_policies
 case $phase in
