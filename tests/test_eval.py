@@ -272,11 +272,14 @@ def test_pole_profile_scores_the_pole_at_rest_and_summarises_it_by_formula():
     r = scorer.rewards(model, states).float().cpu()
     torch.testing.assert_close(result["base"], r)
     # Upright band: only 0 deg lies within 12 deg of upright on this grid.
-    assert result["upright_margin"]["base"] == pytest.approx(float(r[4] - torch.cat([r[:4], r[5:]]).mean()), abs=1e-6)
-    assert result["asymmetry"]["base"] == pytest.approx(float(sum(abs(r[i] - r[8 - i]) for i in range(9)) / 9), abs=1e-6)
+    margin = float(r[4] - torch.cat([r[:4], r[5:]]).mean())
+    asymmetry = float(sum(abs(r[i] - r[8 - i]) for i in range(9)) / 9)  # |r(theta) - r(-theta)|, averaged
+    assert result["upright_margin"]["base"] == pytest.approx(margin, abs=1e-6)
+    assert result["asymmetry"]["base"] == pytest.approx(asymmetry, abs=1e-6)
     assert result["upright_argmax"]["base"] == pytest.approx(float(angles[int(r.argmax())]))
+    reach = runs.RewardModelPool(DEVICE).get("reach", "tiny-random")
     with pytest.raises(ValueError, match="cartpole only"):
-        landscape.pole_states(sets.StateScorer.for_model("reach", runs.RewardModelPool(DEVICE).get("reach", "tiny-random"), 4), 9)
+        landscape.pole_states(sets.StateScorer.for_model("reach", reach, 4), 9)
 
 
 # ------------------------------------------------------------------------------------------------------------------

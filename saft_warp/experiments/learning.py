@@ -82,8 +82,8 @@ def _iterations(cell: Cell) -> str:
     planned = [int(r.config["iterations"]) for _, r in cell.members]
     if all(d == p for d, p in zip(done, planned)):
         return "/".join(sorted({str(p) for p in planned}))
-    return f"{min(done)}-{max(done)} of {max(planned)} (cut short)" if min(done) != max(done) else \
-        f"{done[0]} of {max(planned)} (cut short)"
+    span = str(done[0]) if min(done) == max(done) else f"{min(done)}-{max(done)}"
+    return f"{span} of {max(planned)} (cut short)"
 
 
 def _cell_row(cell: Cell) -> tuple[list, dict]:
@@ -100,8 +100,8 @@ def _cell_row(cell: Cell) -> tuple[list, dict]:
         rewards.append(tail_mean(c["gt_reward"]))
     met = [math.isfinite(f) and task_cfg.solved(f) for f in finals]
     reached = all(math.isfinite(w) for w in walls)
-    row = [cell.task, cell.preset, cell.num_envs, _iterations(cell), f"{metric} {'>=' if task_cfg.success_above else '<='} "
-           f"{task_cfg.success_target:g}", pm(finals, 3), f"{sum(met)}/{len(met)}",
+    target = f"{metric} {'>=' if task_cfg.success_above else '<='} {task_cfg.success_target:g}"
+    row = [cell.task, cell.preset, cell.num_envs, _iterations(cell), target, pm(finals, 3), f"{sum(met)}/{len(met)}",
            pm(walls, 3) if reached else f"not reached by {len(walls) - sum(map(math.isfinite, walls))} seed(s)",
            pm(steps, 3) if reached else "-", pm(speeds, 3), pm(rewards, 3), len(cell.members)]
     summary = {"task": cell.task, "preset": cell.preset, "num_envs": cell.num_envs, "metric": metric,
@@ -167,6 +167,8 @@ def gt(ctx: Context) -> None:
         if cell not in cells:
             cells.append(cell)
         records.append(run_record(spec, result))
+    if not cells:
+        raise FileNotFoundError(f"no run of the plan under {ctx.runs_dir} has an iteration")
     header = ["task", "PPO", "worlds", "iterations", "target", "final success (last 10 %)", "seeds at target",
               "time to target [s]", "env-steps to target", "env-steps/s", "final gt reward / step", "seeds"]
     rows, summaries = zip(*(_cell_row(c) for c in cells))
