@@ -154,6 +154,14 @@ def read_progress(run_dir: Path) -> list[dict[str, float]]:
     return read_csv_floats(Path(run_dir) / "progress.csv")
 
 
+def read_run(run_dir: Path) -> RunResult:
+    """A run folder as it is, trained nothing: its config.json and progress.csv (no checkpoint needed, e.g. the
+    curves brought back from a machine that was taken back)."""
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    return RunResult(run_dir, config, read_progress(run_dir), run_dir / "none", None, 0.0, True)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Reward models of runs
 # ----------------------------------------------------------------------------------------------------------------

@@ -28,9 +28,11 @@ from saft_warp.experiments.common import (
     RunSpec,
     curve,
     final,
+    final_success,
     float_list,
     int_list,
     mean_std,
+    meets_target,
     plot_curves,
     pm,
     run_record,
@@ -89,15 +91,15 @@ def _curve_experiment(ctx: Context, tasks: list[str], methods_of: Callable[[str]
                 records.append(run_record(spec, r, **extra))
                 finals.append(final(r)["final_gt_reward"])
             returns = [final(r)["final_gt_return"] for _, r in members]
-            success = [tail_mean(curve(r).get(task_cfg.success_metric, [])) for _, r in members]
-            solved = sum(math.isfinite(v) and task_cfg.solved(v) for v in success)
+            success = [final_success(r) for _, r in members]
+            solved = sum(meets_target(task, v) for v in success)
             row = [task, method, f"{task_cfg.success_metric} {pm(success, 3)}", f"{solved}/{len(success)}",
                    pm(finals), pm(returns), len(members)]
             if with_epic:
                 row.insert(6, pm(epics) if epics else "-")
             rows.append(row)
         plot_curves(ax, groups, title=f"{task}")
-        plot_curves(success_ax, groups, key=envs.task_config(task).success_metric, title=f"{task}: success")
+        plot_curves(success_ax, groups, key=task_cfg.success_metric, title=f"{task}: success")
     fig.suptitle(title)
     header = ["task", "method", "final success (last 10 %)", "seeds at target", "final gt reward / step",
               "final gt return"]

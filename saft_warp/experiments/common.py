@@ -368,6 +368,16 @@ def final(result: runs.RunResult) -> dict[str, float]:
             "final_gt_return": tail_mean(c.get("gt_return", []), 0.25)}
 
 
+def final_success(result: runs.RunResult) -> float:
+    """The task's success metric over the last 10 % of iterations (NaN where it was never measured)."""
+    return tail_mean(curve(result).get(envs.task_config(result.config["task"]).success_metric, []))
+
+
+def meets_target(task: str, value: float) -> bool:
+    """Whether a final success value meets the task's target (a NaN never does)."""
+    return math.isfinite(value) and envs.task_config(task).solved(value)
+
+
 def mean_std(values: list[float]) -> tuple[float, float]:
     """Mean and sample standard deviation of the finite values (std 0 for one value, NaN for none)."""
     v = [x for x in values if x is not None and math.isfinite(x)]

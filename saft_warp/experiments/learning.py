@@ -11,7 +11,6 @@ the final success, the time to the task's target and the env-steps/s.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,8 @@ from typing import Any
 
 from saft_warp import envs
 from saft_warp.eval import results, runs
-from saft_warp.experiments.common import Context, RunSpec, curve, mean_std, pm, run_record, saft_method, tail_mean
+from saft_warp.experiments.common import (Context, RunSpec, curve, final_success, mean_std, meets_target, pm,
+                                         run_record, saft_method, tail_mean)
 
 #: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
 PLANS: dict[str, dict[str, list[tuple[int, int]]]] = {
@@ -92,13 +92,13 @@ def _cell_row(cell: Cell) -> tuple[list, dict]:
     finals, walls, steps, speeds, rewards = [], [], [], [], []
     for _, result in cell.members:
         c = curve(result)
-        finals.append(tail_mean(c.get(metric, [])))
+        finals.append(final_success(result))
         wall, step = time_to_target(task_cfg, c)
         walls.append(wall)
         steps.append(step)
         speeds.append(tail_mean(c["env_steps_per_s"], 0.5))
         rewards.append(tail_mean(c["gt_reward"]))
-    met = [math.isfinite(f) and task_cfg.solved(f) for f in finals]
+    met = [meets_target(cell.task, f) for f in finals]
     reached = all(math.isfinite(w) for w in walls)
     target = f"{metric} {'>=' if task_cfg.success_above else '<='} {task_cfg.success_target:g}"
     row = [cell.task, cell.preset, cell.num_envs, _iterations(cell), target, pm(finals, 3), f"{sum(met)}/{len(met)}",
@@ -155,7 +155,7 @@ def gt(ctx: Context) -> None:
         plan = [(spec, cell) for spec, cell in plan if (ctx.runs_dir / spec.name / "progress.csv").exists()]
         if not plan:
             raise FileNotFoundError(f"--report-only: no run folder of the plan under {ctx.runs_dir}")
-        done = [_read_run(ctx.runs_dir / spec.name) for spec, _ in plan]
+        done = [runs.read_run(ctx.runs_dir / spec.name) for spec, _ in plan]
     else:
         done = ctx.train_all([spec for spec, _ in plan])
     cells: list[Cell] = []
@@ -182,12 +182,6 @@ def gt(ctx: Context) -> None:
         table += ("\nMade with `--report-only` from the run folders (trained on "
                   f"{payload['gpu']}); a run cut short counts with the iterations it has.\n")
     ctx.write(payload, _figure(cells), table, seeds)
-
-
-def _read_run(run_dir: Path) -> runs.RunResult:
-    """A run folder as it is (config.json and progress.csv; no checkpoint needed), trained nothing."""
-    config = json.loads((run_dir / "config.json").read_text())
-    return runs.RunResult(run_dir, config, runs.read_progress(run_dir), run_dir / "none", None, 0.0, True)
 
 
 def _trained_on(ctx: Context) -> str:
