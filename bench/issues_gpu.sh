@@ -6,6 +6,7 @@
 #   bash bench/issues_gpu.sh SECONDS learn   # experiments gt (every task, 3 seeds), bench/concurrency.py
 #   bash bench/issues_gpu.sh SECONDS saft    # experiments epic (5 seeds), sweep (saft-tiny's lr); SOAK=1: soak.py
 #   bash bench/issues_gpu.sh SECONDS more    # experiments policy and labels
+# SEED=DIR fills /tmp/exp from a carried folder first (gt policies, EPIC sets); SWEEP_TASKS: see the saft phase.
 # DRY=1 runs each phase tiny on the CPU (checks the script here).
 set -u
 left=${1:?seconds left in the call}
@@ -54,6 +55,9 @@ if [[ -d /tmp/exp && $(cat /tmp/exp/code.sha1 2>/dev/null) != "$code" ]]; then
   echo "/tmp/exp holds runs of other code: moved to /tmp/exp.old.$(date +%s)"; mv /tmp/exp "/tmp/exp.old.$(date +%s)"
 fi
 mkdir -p /tmp/exp && echo "$code" > /tmp/exp/code.sha1
+# SEED=DIR (a carried folder laid out like /tmp/exp: gt/runs/..., cache/eval_sets/...) fills in what the machine
+# lacks, e.g. gt policies and EPIC sets built on a CPU, so a fresh machine spends its minutes on the SAFT runs.
+if [[ -n ${SEED:-} ]]; then cp -rn "$SEED"/. /tmp/exp/ && echo "seeded /tmp/exp from $SEED: $(du -sh "$SEED" | cut -f1)"; fi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee /tmp/exp/gpu.txt
 find_gt_policies
 case $phase in
@@ -64,17 +68,21 @@ case $phase in
     job gt -m saft_warp.experiments gt "${size[@]}" "${common[@]}" "${worlds[@]}"
     job concurrency "$here/concurrency.py" "${concurrency[@]}" ;;
   saft)  # epic with the sweep's rates where a sweep finished (else saft_warp.rl.models.ADAPTER_LR), then the sweep
-    # SAFT_TASKS=reach,repose: only those tasks; CONCURRENCY=1: bench/concurrency.py first (a short one)
-    lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
+    # SAFT_TASKS=reach,repose: only those tasks; CONCURRENCY=1: bench/concurrency.py first (a short one);
+    # SWEEP_TASKS=reach,repose: the sweep on those tasks first, so that epic runs with its rates (the other tasks
+    # keep their defaults), and no sweep after
     tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
     [[ ${CONCURRENCY:-0} == 1 ]] && job concurrency "$here/concurrency.py" "${concurrency[@]}" --runs 1,4,8 --iterations 5 --timeout 90
-    job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
-    [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
-  more)
+    [[ -n ${SWEEP_TASKS:-} ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" --tasks "$SWEEP_TASKS" "${gt_policies[@]}"
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
-    job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
+    job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    [[ -z ${SWEEP_TASKS:-} ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
+    [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
+  more)  # SAFT_TASKS=reach,repose: only those tasks
+    lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
+    tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
+    job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
 # Everything but checkpoints, TensorBoard files and caches comes back in one file: the runs' progress.csv and

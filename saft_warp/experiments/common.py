@@ -234,10 +234,11 @@ class Context:
 
     def adapter_lr_source(self) -> str:
         """Where the runs' adapter learning rates come from (for the result files)."""
+        default = ("the backbone's default (saft_warp.rl.models.ADAPTER_LR; saft-tiny: CartPole's and MountainCar's "
+                   "from the CPU sweep on seeds 100 and 101, Reach's and ReposeCube's 1e-4 chosen a priori)")
         if self._adapter_lrs:
-            return f"a sweep's choice ({self.args.adapter_lrs}): {self._adapter_lrs}"
-        return ("the backbone's default (saft_warp.rl.models.ADAPTER_LR; saft-tiny: CartPole's and MountainCar's "
-                "from the CPU sweep on seeds 100 and 101, Reach's and ReposeCube's 1e-4 chosen a priori)")
+            return f"a sweep's choice ({self.args.adapter_lrs}): {self._adapter_lrs}; other tasks: {default}"
+        return default
 
     def _announce(self, spec: RunSpec, cfg: TrainConfig) -> None:
         self._planned = max(self._planned, self._done + 1)
