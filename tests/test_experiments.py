@@ -151,6 +151,11 @@ def test_gt_worlds_keeps_only_the_plans_runs_at_those_counts():
         ("reach", 1024, "tuned", 0), ("reach", 1024, "tuned", 1), ("reach", 1024, "paper", 0)}
     ctx.args.worlds = None
     assert len(learning._plan(ctx, ["cartpole"], [0, 1])) == 2 + 1 + 2
+    ctx.args.presets = ["tuned"]  # the paper preset's run at the first count is left out
+    assert {s.fields["ppo"] for s, _ in learning._plan(ctx, ["cartpole"], [0, 1])} == {"tuned"}
+    assert len(learning._plan(ctx, ["cartpole"], [0, 1])) == 2 + 2
+    ctx.args.presets = ["paper"]
+    assert [(s.fields["num_envs"], s.seed) for s, _ in learning._plan(ctx, ["cartpole"], [0, 1])] == [(64, 0)]
 
 
 def test_gt_report_only_builds_the_table_from_run_folders_and_marks_a_run_cut_short(tmp_path):
@@ -212,6 +217,7 @@ def test_pbrl_match_is_the_first_query_count_from_which_it_stays_above_saft():
     (["epic", "--tiny", "--device", "cpu", "--gt-policy", "cartpole=/nonexistent.pt"], "no such file"),
     (["gt", "--tiny", "--device", "cpu", "--worlds", "0"], "--worlds must be >= 1"),
     (["gt", "--tiny", "--device", "cpu", "--worlds", "7"], "no run of the tiny plan has these world counts"),
+    (["gt", "--tiny", "--device", "cpu", "--presets", "tuned,fast"], "unknown PPO preset(s) ['fast']"),
 ])
 def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
     with pytest.raises(SystemExit) as exit_info:

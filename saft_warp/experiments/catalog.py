@@ -508,9 +508,19 @@ def _flags_sweep(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lrs", type=float_list, default=None, help="adapter learning rates (default 1e-6,1e-5,1e-4,1e-3)")
 
 
+def _presets(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = sorted(set(names) - {"tuned", "paper"})
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown PPO preset(s) {unknown or text!r}: choose from tuned, paper")
+    return names
+
+
 def _flags_gt(p: argparse.ArgumentParser) -> None:
     p.add_argument("--worlds", type=int_list, default=None,
                    help="only the plan's runs at these world counts, comma-separated (default: all of them)")
+    p.add_argument("--presets", type=_presets, default=None,
+                   help="only the plan's runs with these PPO presets, comma-separated: tuned, paper (default: both)")
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: the table and figure from the run folders already under OUT_DIR/gt/runs "
                         "(their progress.csv and config.json, e.g. brought back from a GPU call cut short); a run "

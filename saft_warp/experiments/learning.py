@@ -54,6 +54,8 @@ def _plan(ctx: Context, tasks: list[str], seeds: list[int]) -> list[tuple[RunSpe
             if ctx.args.worlds and num_envs not in ctx.args.worlds:
                 continue
             for preset in ("tuned", "paper") if k == 0 else ("tuned",):  # paper: at the plan's first count
+                if getattr(ctx.args, "presets", None) and preset not in ctx.args.presets:
+                    continue
                 for seed in seeds if preset == "tuned" else seeds[:1]:
                     fields = {"ppo": preset, "num_envs": ctx.args.num_envs or num_envs,
                               "iterations": ctx.args.iterations or iterations, "epic_interval": 0}
@@ -148,8 +150,10 @@ def gt(ctx: Context) -> None:
     seeds = ctx.seeds(3)
     plan = _plan(ctx, tasks, seeds)
     if not plan:
-        raise ValueError(f"--worlds {ctx.args.worlds}: no run of the {size} plan has these world counts "
-                         f"({ {t: [n for n, _ in PLANS[size].get(t) or PLANS['quick'][t]] for t in tasks} })")
+        raise ValueError(f"--worlds {ctx.args.worlds} / --presets {getattr(ctx.args, 'presets', None)}: no run of "
+                         f"the {size} plan has these world counts and presets "
+                         f"({ {t: [n for n, _ in PLANS[size].get(t) or PLANS['quick'][t]] for t in tasks} }; the paper "
+                         "preset runs at each task's first count)")
     report_only = getattr(ctx.args, "report_only", False)
     if report_only:
         plan = [(spec, cell) for spec, cell in plan if (ctx.runs_dir / spec.name / "progress.csv").exists()]
