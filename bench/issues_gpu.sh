@@ -70,13 +70,13 @@ case $phase in
   saft)  # epic with the sweep's rates where a sweep finished (else saft_warp.rl.models.ADAPTER_LR), then the sweep
     # SAFT_TASKS=reach,repose: only those tasks; CONCURRENCY=1: bench/concurrency.py first (a short one);
     # SWEEP_TASKS=reach,repose: the sweep on those tasks first, so that epic runs with its rates (the other tasks
-    # keep their defaults), and no sweep after
+    # keep their defaults), and no sweep after; SWEEP=0: epic only
     tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
     [[ ${CONCURRENCY:-0} == 1 ]] && job concurrency "$here/concurrency.py" "${concurrency[@]}" --runs 1,4,8 --iterations 5 --timeout 90
     [[ -n ${SWEEP_TASKS:-} ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" --tasks "$SWEEP_TASKS" "${gt_policies[@]}"
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    [[ -z ${SWEEP_TASKS:-} ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
+    [[ -z ${SWEEP_TASKS:-} && ${SWEEP:-1} == 1 ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
     [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
   more)  # SAFT_TASKS=reach,repose: only those tasks
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)

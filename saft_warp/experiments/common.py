@@ -234,8 +234,8 @@ class Context:
 
     def adapter_lr_source(self) -> str:
         """Where the runs' adapter learning rates come from (for the result files)."""
-        default = ("the backbone's default (saft_warp.rl.models.ADAPTER_LR; saft-tiny: CartPole's and MountainCar's "
-                   "from the CPU sweep on seeds 100 and 101, Reach's and ReposeCube's 1e-4 chosen a priori)")
+        default = ("the backbone's default (saft_warp.rl.models.ADAPTER_LR; saft-tiny: the CPU sweeps on seeds 100 "
+                   "and 101, results/cpu/sweep and results/cpu/sweep-reach-repose)")
         if self._adapter_lrs:
             return f"a sweep's choice ({self.args.adapter_lrs}): {self._adapter_lrs}; other tasks: {default}"
         return default

@@ -19,10 +19,11 @@ PAPER_BACKBONE = ("ViT-B-16", "laion2b_s34b_b88k")
 #: The paper's adapter learning rate (Adam, ViT-B-16), the default of every backbone without its own entry.
 PAPER_ADAPTER_LR = 1e-6
 #: Adapter learning rates per backbone (the name before any ':tag') and task. saft-tiny is ~20x smaller than
-#: ViT-B-16 and its rewards move little at 1e-6 within a run's budget. CartPole's and MountainCar's come from the
-#: sweep on seeds 100 and 101, which are never reported (``python -m saft_warp.experiments sweep --quick --vlm
-#: saft-tiny``, on 2 CPU cores: results/cpu/sweep/; the largest mean EPIC reduction of 1e-6..1e-3). Reach's and
-#: ReposeCube's 1e-4 is chosen a priori, on no seed: their sweep needs the GPU and has not run there.
+#: ViT-B-16 and its rewards move little at 1e-6 within a run's budget. Every task's value comes from the sweep on
+#: seeds 100 and 101, which are never reported (``python -m saft_warp.experiments sweep --quick --vlm saft-tiny``,
+#: on 2 CPU cores; the largest mean EPIC reduction of 1e-6..1e-3): CartPole's and MountainCar's in
+#: results/cpu/sweep/, Reach's and ReposeCube's in results/cpu/sweep-reach-repose/ (there 1e-4 had been chosen a
+#: priori before the sweep ran, and the sweep kept it; 1e-3 makes both worse).
 ADAPTER_LR: dict[str, dict[str, float]] = {
     tiny.SAFT_TINY: {"cartpole": 1e-4, "mountaincar": 1e-3, "reach": 1e-4, "repose": 1e-4},
 }
