@@ -18,6 +18,7 @@ from typing import Any
 import open_clip
 
 from saft_warp import envs
+from saft_warp.envs.task import PPO_PRESETS
 from saft_warp.eval import results
 from saft_warp.experiments import learning
 from saft_warp.saft.methods import METHODS
@@ -510,9 +511,10 @@ def _flags_sweep(p: argparse.ArgumentParser) -> None:
 
 def _presets(text: str) -> list[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
-    unknown = sorted(set(names) - {"tuned", "paper"})
+    unknown = sorted(set(names) - set(PPO_PRESETS))
     if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown PPO preset(s) {unknown or text!r}: choose from tuned, paper")
+        raise argparse.ArgumentTypeError(f"unknown PPO preset(s) {unknown or text!r}: "
+                                         f"choose from {', '.join(PPO_PRESETS)}")
     return names
 
 
