@@ -247,3 +247,50 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
     parallel = smoke("epic", tmp_path / "b", cache, "--iterations", "4", "--seeds", "0,1", "--jobs", "2")
     assert parallel["runs"][0]["epic_after"]["epic"] == pytest.approx(first["runs"][0]["epic_after"]["epic"],
                                                                       abs=1e-4)
+
+
+def test_sigterm_to_the_experiment_alone_stops_its_worker_runs_with_a_checkpoint(tmp_path, cache):
+    """``kill`` of the experiment's process (not of its process group) reaches the runs in its ``--jobs`` workers:
+    each saves a checkpoint and stops, and no worker process is left behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from saft_warp.rl import checkpoints
+
+    iterations = 400  # far more than run before the signal
+    argv = [sys.executable, "-m", "saft_warp.experiments", "epic", "--quick", "--device", "cpu", "--tiny",
+            "--out-dir", str(tmp_path), "--cache-dir", str(cache), "--iterations", str(iterations),
+            "--seeds", "0,1", "--jobs", "2"]
+    log = (tmp_path / "log.txt").open("w")
+    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    runs_dir = tmp_path / "epic" / "runs"
+    saft_runs = [runs_dir / f"cartpole_saft-cal_s{seed}" for seed in (0, 1)]
+    try:
+        deadline = time.time() + 300
+        while not all((r / "progress.csv").is_file() and len((r / "progress.csv").read_text().splitlines()) > 2
+                      for r in saft_runs):
+            assert proc.poll() is None and time.time() < deadline, (tmp_path / "log.txt").read_text()[-3000:]
+            time.sleep(0.5)
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        log.close()
+    text = (tmp_path / "log.txt").read_text()
+    assert "the same command resumes them" in text
+    for run in saft_runs:
+        saved = checkpoints.resolve(run).name
+        stopped_at = int(saved.removeprefix("checkpoint_").removesuffix(".safetensors"))
+        assert 0 < stopped_at < iterations, (run, saved)
+    deadline = time.time() + 30
+    while True:  # the workers (and multiprocessing's resource tracker) share the session's process group
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.time() < deadline, "worker processes outlived the experiment"
+        time.sleep(0.5)

@@ -137,25 +137,45 @@ def test_ground_truth_never_reaches_the_saft_phase(tmp_path, method):
         assert torch.equal(clean, poisoned)
 
 
-def test_sigterm_saves_a_checkpoint_first(tmp_path, monkeypatch):
-    cfg = train.parse_config([*SMALL, "--log-dir", str(tmp_path), "--run-name", "killed", "--method", "saft-cal",
+def stop_after_iteration_1(tmp_path: Path, name: str, stop) -> tuple[Trainer, int]:
+    """A 10-iteration run that ``stop()`` asks to stop during iteration 1; the trainer and its exit status."""
+    cfg = train.parse_config([*SMALL, "--log-dir", str(tmp_path), "--run-name", name, "--method", "saft-cal",
                               "--iterations", "10"], train.build_parser())
     trainer = Trainer(cfg)
     iteration = trainer.iteration
 
-    def iteration_then_kill(it, *a):
+    def iteration_then_stop(it, *a):
         figures = iteration(it, *a)
         if it == 1:
-            os.kill(os.getpid(), signal.SIGTERM)  # a real signal, delivered to the run's handler
+            stop()
         return figures
 
-    trainer.iteration = iteration_then_kill
+    trainer.iteration = iteration_then_stop
     with pytest.raises(SystemExit) as exit_info:
         trainer.run()
-    assert exit_info.value.code == 128 + signal.SIGTERM
+    return trainer, exit_info.value.code
+
+
+def test_sigterm_saves_a_checkpoint_first(tmp_path):
+    trainer, status = stop_after_iteration_1(tmp_path, "killed", lambda: os.kill(os.getpid(), signal.SIGTERM))
+    assert status == 128 + signal.SIGTERM  # a real signal, delivered to the run's handler
     assert (tmp_path / "killed" / "checkpoint_2.safetensors").is_file()
     assert signal.getsignal(signal.SIGTERM) is not trainer.stop._handle  # handlers restored
     assert checkpoints.resolve(tmp_path / "killed").name == "checkpoint_2.safetensors"
+
+
+def test_the_pools_stop_event_saves_and_stops_a_run_like_a_signal(tmp_path, monkeypatch):
+    import threading
+
+    from saft_warp.rl import trainer as trainer_module
+
+    event = threading.Event()
+    monkeypatch.setattr(trainer_module, "_outside_stop", None)
+    trainer_module.stop_runs_when(event)
+    # What the pool's parent does on SIGTERM: it sets the event, and no signal reaches this process.
+    _, status = stop_after_iteration_1(tmp_path, "stopped", event.set)
+    assert status == 128 + signal.SIGTERM
+    assert checkpoints.resolve(tmp_path / "stopped").name == "checkpoint_2.safetensors"
 
 
 def test_video_is_written(tmp_path):

@@ -9,6 +9,9 @@ import dataclasses
 import json
 import math
 import multiprocessing as mp
+import signal
+import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -17,6 +20,7 @@ from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
+from saft_warp.rl import trainer
 from saft_warp.rl.config import TrainConfig, resolve
 from saft_warp.rl.models import saft_budget
 from saft_warp.rl.trainer import default_threads
@@ -108,6 +112,57 @@ class RunSpec:
         return "_".join(p for p in (self.task, self.method, self.tag, f"s{self.seed}") if p)
 
 
+class RunNotStarted(RuntimeError):
+    """A queued run of a pool that a stop signal kept from starting."""
+
+
+def _pool_worker_init(stop: Any) -> None:
+    """A pool worker hears a stop through the pool's event, not through signals: between runs it ignores SIGINT
+    and SIGTERM (a Ctrl-C or ``timeout`` reaches the whole process group), and each run saves and stops once the
+    event is set (a run's own handlers still take a signal sent to the worker alone)."""
+    trainer.stop_runs_when(stop)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def _run_unless_stopping(cfg: TrainConfig, report_every: int, label: str) -> runs.RunResult:
+    """A pool worker's job: one run, unless the pool is stopping (then nothing is started or written)."""
+    if trainer.stop_asked_from_outside():
+        raise RunNotStarted(label)
+    return runs.run_training(cfg, report_every, label)
+
+
+class PoolStop:
+    """While a pool of runs trains: SIGINT or SIGTERM to this process sets ``event``, so that every running run
+    saves a checkpoint and stops and no queued run starts (``kill`` of this process alone reaches the workers
+    too); a second signal aborts and ends the workers."""
+
+    def __init__(self, event: Any) -> None:
+        self.event = event
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "PoolStop":
+        if threading.current_thread() is threading.main_thread():  # handlers can be set there only
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is not None:
+            for worker in mp.active_children():
+                worker.kill()  # between runs a worker ignores SIGTERM (_pool_worker_init)
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.event.set()
+        print(f"\n{signal.Signals(signum).name}: every run in progress saves a checkpoint and stops (send it again "
+              "to abort without saving)", file=sys.stderr, flush=True)
+
+
 class Context:
     """One experiment invocation: flags, sizes, the runs it trains, EPIC, result files."""
 
@@ -176,14 +231,23 @@ class Context:
         by_name = {s.name: s for s in specs}
         if self.args.jobs > 1 and len(todo) > 1:
             threads = max(1, default_threads() // self.args.jobs)
-            with ProcessPoolExecutor(max_workers=self.args.jobs, mp_context=mp.get_context("spawn")) as workers:
+            spawn = mp.get_context("spawn")
+            with PoolStop(spawn.Event()) as stop, ProcessPoolExecutor(
+                    max_workers=self.args.jobs, mp_context=spawn, initializer=_pool_worker_init,
+                    initargs=(stop.event,)) as workers:
                 running = {}
                 for name in todo:
                     cfg = dataclasses.replace(self.config(by_name[name]), threads=threads)
                     self._announce(by_name[name], cfg)
-                    running[workers.submit(runs.run_training, cfg, max(1, cfg.iterations // 5), name)] = name
+                    running[workers.submit(_run_unless_stopping, cfg, max(1, cfg.iterations // 5), name)] = name
                 for future in as_completed(running):
+                    if stop.event.is_set() and isinstance(future.exception(), (SystemExit, RunNotStarted)):
+                        continue  # saved and stopped (or never started) because of the signal
                     self._finished(by_name[running[future]], future.result())
+            if stop.signum is not None:
+                print(f"stopped by {signal.Signals(stop.signum).name}: the runs in progress saved a checkpoint; "
+                      "the same command resumes them", file=sys.stderr, flush=True)
+                raise SystemExit(128 + stop.signum)
         for name in todo:
             if name not in self.results:
                 spec = by_name[name]

@@ -44,12 +44,35 @@ class RunStopped(RuntimeError):
     """The run stopped before its end: diverged (non-finite values) or asked to by a signal."""
 
 
+#: Set in a worker of a pool of runs (``saft_warp.experiments``): once set, the worker's runs save and stop as if
+#: signalled. An event rather than a forwarded signal, so a worker that the signal also reached (Ctrl-C, GNU
+#: ``timeout``: the whole process group) does not take the two for "send it again to abort".
+_outside_stop: Any = None
+
+
+def stop_runs_when(event: Any) -> None:
+    """From now on, every run in this process saves and stops at its next step once ``event`` (a
+    ``multiprocessing`` Event) is set; a pool's worker initializer."""
+    global _outside_stop
+    _outside_stop = event
+
+
+def stop_asked_from_outside() -> bool:
+    """The event given to :func:`stop_runs_when` is set."""
+    return _outside_stop is not None and _outside_stop.is_set()
+
+
 class StopRequest:
-    """SIGINT/SIGTERM ask the run to save and stop after the current step of work; a second one aborts."""
+    """SIGINT/SIGTERM (or the pool's event: :func:`stop_runs_when`) ask the run to save and stop after the current
+    step of work; a second signal aborts."""
 
     def __init__(self) -> None:
         self.signum: int | None = None
         self._previous: dict = {}
+
+    @property
+    def asked(self) -> bool:
+        return self.signum is not None or stop_asked_from_outside()
 
     def install(self) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -242,7 +265,7 @@ class Trainer:
     # -- distributed runs ------------------------------------------------------------------------------------
     def stop_requested(self) -> bool:
         """A signal asked to stop; in a distributed run, on any rank (so that all ranks stop together)."""
-        asked = self.stop.signum is not None
+        asked = self.stop.asked
         if self.rank.world_size == 1:
             return asked
         flag = torch.tensor([1.0 if asked else 0.0], device=self.device)
