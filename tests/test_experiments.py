@@ -7,6 +7,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -18,6 +23,7 @@ from saft_warp import envs
 from saft_warp.experiments import learning
 from saft_warp.experiments.__main__ import main as experiments_main
 from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
+from saft_warp.rl import checkpoints
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -230,7 +236,6 @@ def test_misuse_is_one_line_with_status_2(argv, message, out, capsys):
 def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tmp_path, cache, capsys):
     first = smoke("epic", tmp_path / "a", cache, "--iterations", "4")
     run_dir = Path(first["runs"][0]["run_dir"])
-    from saft_warp.rl import checkpoints
 
     finished = checkpoints.load(run_dir / "checkpoint_4.safetensors").state
     (run_dir / "checkpoint_4.safetensors").unlink()  # a machine lost after iteration 3
@@ -252,14 +257,6 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
 def test_sigterm_to_the_experiment_alone_stops_its_worker_runs_with_a_checkpoint(tmp_path, cache):
     """``kill`` of the experiment's process (not of its process group) reaches the runs in its ``--jobs`` workers:
     each saves a checkpoint and stops, and no worker process is left behind."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    from saft_warp.rl import checkpoints
-
     iterations = 400  # far more than run before the signal
     argv = [sys.executable, "-m", "saft_warp.experiments", "epic", "--quick", "--device", "cpu", "--tiny",
             "--out-dir", str(tmp_path), "--cache-dir", str(cache), "--iterations", str(iterations),

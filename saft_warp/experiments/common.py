@@ -132,35 +132,31 @@ def _run_unless_stopping(cfg: TrainConfig, report_every: int, label: str) -> run
     return runs.run_training(cfg, report_every, label)
 
 
-class PoolStop:
+class PoolStop(trainer.StopRequest):
     """While a pool of runs trains: SIGINT or SIGTERM to this process sets ``event``, so that every running run
     saves a checkpoint and stops and no queued run starts (``kill`` of this process alone reaches the workers
-    too); a second signal aborts and ends the workers."""
+    too); a second signal aborts and ends the workers. A run's own :class:`~saft_warp.rl.trainer.StopRequest`,
+    with the pool's two extra steps."""
 
     def __init__(self, event: Any) -> None:
+        super().__init__()
         self.event = event
-        self.signum: int | None = None
-        self._previous: dict = {}
 
     def __enter__(self) -> "PoolStop":
         if threading.current_thread() is threading.main_thread():  # handlers can be set there only
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handle)
+            self.install()
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
+        self.restore()
 
     def _handle(self, signum: int, frame: Any) -> None:
-        if self.signum is not None:
+        if self.signum is None:
+            self.event.set()
+        else:
             for worker in mp.active_children():
                 worker.kill()  # between runs a worker ignores SIGTERM (_pool_worker_init)
-            raise KeyboardInterrupt
-        self.signum = signum
-        self.event.set()
-        print(f"\n{signal.Signals(signum).name}: every run in progress saves a checkpoint and stops (send it again "
-              "to abort without saving)", file=sys.stderr, flush=True)
+        super()._handle(signum, frame)
 
 
 class Context:
