@@ -5,6 +5,7 @@ with the csv module); the PbRL matching rule on curves written here; reuse of fi
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -16,8 +17,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import imageio.v2 as imageio
-import torch
 import pytest
+import torch
 
 from saft_warp import envs
 from saft_warp.experiments import learning
@@ -144,7 +145,66 @@ def test_finished_runs_are_reused(out, cache, capsys):
     capsys.readouterr()
     smoke("averaging", out, cache)
     text = capsys.readouterr().out
-    assert text.count("reusing") == 4  # the operating point, then base, averaging and saft-cal from it
+    reused = [line for line in text.splitlines() if "reusing" in line and "/averaging/runs/" in line]
+    assert len(reused) == 4  # the operating point, then base, averaging and saft-cal from it
+    assert "pretraining updates, then" in text and "replacing" not in text and "iteration 1/" not in text
+
+
+def test_a_run_saved_before_a_setting_existed_is_the_same_run_at_its_default():
+    from saft_warp.eval.runs import _same_run
+    from saft_warp.rl.config import TrainConfig, resolve
+
+    wanted = resolve(TrainConfig(task="cartpole", method="base", vlm="tiny-random", device="cpu"))
+    saved = dataclasses.asdict(wanted)
+    del saved["epic_set"]  # a config.json written before --epic-set
+    assert _same_run(saved, wanted)
+    assert not _same_run(saved, dataclasses.replace(wanted, epic_set="heldout.safetensors"))
+    assert not _same_run({**saved, "unknown_setting": 1}, wanted)
+
+
+def test_the_runs_read_a_held_out_set_drawn_as_the_reported_one_from_other_seeds(out, cache):
+    from saft_warp.eval import sets
+    from saft_warp.files import load_state
+    from saft_warp.rl import evalset
+
+    data = smoke("epic", out, cache, "--seeds", "0,1")  # the runs of test_epic_table_has_..., reused
+    reported = sets.load_or_build(sets.EvalSetConfig(**data["eval_sets"]["cartpole"]["config"]),
+                                  gt_policy=data["eval_sets"]["cartpole"]["gt_policy"])
+    files = set()
+    for run in data["runs"]:
+        config = json.loads((Path(run["run_dir"]) / "config.json").read_text())
+        point = json.loads((Path(run["fields"]["operating_point"]) / "config.json").read_text())
+        assert config["epic_set"] == point["epic_set"]  # one set per seed: the point's and its branches'
+        files.add(config["epic_set"])
+        frames, header = load_state(config["epic_set"], evalset.FORMAT)
+        drawn = header["set"]["config"]
+        assert drawn["seed"] == 1000 + run["seed"] != reported.meta["config"]["seed"]
+        # In the reported set's proportions (half random, half from its gt policy), epic_states large.
+        assert (drawn["random_states"], drawn["policy_states"]) == (4, 4) == (len(frames["gt"]) // 2,) * 2
+        assert header["set"]["gt_policy"] == reported.meta["gt_policy"]
+        heldout = sets.load_or_build(sets.EvalSetConfig(**drawn), gt_policy=reported.meta["gt_policy"])
+        assert not (heldout.states[:, None, :] == reported.states[None, :, :]).all(-1).any()  # no state shared
+        scorer = sets.StateScorer("cartpole", tuple(header["image_size"]), header["mean"], header["std"], "cpu")
+        assert torch.equal(frames["pixels"], scorer.pixels(heldout.states)) and torch.equal(frames["gt"], heldout.gt)
+    assert len(files) == 2
+
+
+def test_reposecubes_run_set_is_cube_rotations_like_its_reported_one(tmp_path, cache):
+    from saft_warp.envs.repose_cube import ground_truth_of_orientations, random_orientations
+    from saft_warp.experiments.__main__ import build_parser
+    from saft_warp.experiments.common import Context, RunSpec
+    from saft_warp.files import load_state
+    from saft_warp.rl import evalset
+
+    args = build_parser().parse_args(["epic", "--quick", "--device", "cpu", "--tiny", "--out-dir", str(tmp_path),
+                                      "--cache-dir", str(cache)])
+    ctx = Context("epic", args)
+    cfg = ctx.config(RunSpec("repose", "saft-cal", 3))
+    frames, header = load_state(cfg.epic_set, evalset.FORMAT)
+    quats = random_orientations(cfg.epic_states, seed=1003)
+    assert header["set"] == {"kind": "random cube rotations", "count": cfg.epic_states, "seed": 1003}
+    torch.testing.assert_close(frames["gt"], ground_truth_of_orientations(envs.task_config("repose"), quats).float())
+    assert frames["pixels"].shape == (cfg.epic_states, 3, *ctx.pool.get("repose", "tiny-random").image_size)
 
 
 def test_gt_worlds_keeps_only_the_plans_runs_at_those_counts():

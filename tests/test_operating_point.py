@@ -4,6 +4,8 @@ SAFT phase (a zero loss then moves nothing), and methods of one seed branching f
 
 from __future__ import annotations
 
+import csv
+
 import pytest
 import torch
 
@@ -101,3 +103,48 @@ def test_an_operating_point_of_another_task_is_refused(tmp_path, capsys):
                     "--operating-point", str(tmp_path / "point")])
     assert exit_info.value.code == 2
     assert "task 'cartpole', this run has 'mountaincar'" in capsys.readouterr().err
+
+
+def heldout_set_file(tmp_path, image_size):
+    """A run EPIC set file of 8 random-policy CartPole states rendered at ``image_size`` (tiny-random's mean)."""
+    from saft_warp.eval import sets
+
+    rm = model()
+    cfg = sets.EvalSetConfig(task="cartpole", random_states=8, policy_states=0, num_envs=4, horizon=6, seed=1000,
+                             cache_dir=str(tmp_path / "cache"))
+    heldout = sets.load_or_build(cfg)
+    scorer = sets.StateScorer("cartpole", image_size, rm.mean, rm.std, "cpu", batch=4)
+    return sets.write_run_set(heldout, scorer, tmp_path / "heldout.safetensors"), heldout, scorer
+
+
+def test_a_given_epic_set_is_the_one_the_stop_criterion_reads(tmp_path):
+    from saft_warp.eval import runs, sets
+    from saft_warp.files import load_state
+    from saft_warp.rl import evalset
+
+    path, heldout, scorer = heldout_set_file(tmp_path, tuple(model().image_size))
+    assert train.main([*SMALL, "--log-dir", str(tmp_path), "--method", "base", "--run-name", "point",
+                       "--pretrain-updates", "2", "--pretrain-check-every", "1", "--pretrain-until-epic", "0",
+                       "--epic-set", str(path)]) == 0
+    copied, _ = load_state(tmp_path / "point" / "eval_set.safetensors", evalset.FORMAT)
+    assert torch.equal(copied["pixels"], scorer.pixels(heldout.states)) and torch.equal(copied["gt"], heldout.gt)
+    with (tmp_path / "point" / "pretrain.csv").open() as f:
+        logged = [float(r["epic"]) for r in csv.DictReader(f) if r.get("epic")]
+    # The stop criterion's last reading is the operating point's EPIC on those states, as the reported protocol
+    # computes it from the states themselves.
+    point = runs.RewardModelPool("cpu").from_checkpoint(tmp_path / "point" / "checkpoint_0.safetensors")
+    assert logged[-1] == pytest.approx(sets.epic_report(point, heldout, scorer)["epic"], rel=1e-5)
+
+
+def test_an_epic_set_of_another_input_size_or_a_missing_one_is_refused(tmp_path, capsys):
+    height, width = model().image_size
+    path, _, _ = heldout_set_file(tmp_path, (height + 16, width + 16))
+    wrong_size = f"frames (8, 3, {height + 16}, {width + 16}) with ground truth (8,); this run's reward model takes " \
+                 f"(N, 3, {height}, {width})"
+    for given, message in ((path, wrong_size), (tmp_path / "none", "--epic-set")):
+        with pytest.raises(SystemExit) as exit_info:
+            train.main([*SMALL, "--log-dir", str(tmp_path), "--method", "base", "--run-name", "refused",
+                        "--pretrain-updates", "1", "--epic-set", str(given)])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err, err
+    assert not (tmp_path / "refused").exists()

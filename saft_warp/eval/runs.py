@@ -82,8 +82,11 @@ class ReportingTrainer(Trainer):
 
 
 def _same_run(saved: dict, wanted: TrainConfig) -> bool:
+    # A setting missing from a saved config is one added since: the run had its default.
     mine = dataclasses.asdict(wanted)
-    return all(saved.get(k) == v for k, v in mine.items() if k not in _NOT_IDENTITY) and set(saved) == set(mine)
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    return set(saved) <= set(mine) and all(saved.get(k, defaults[k]) == v for k, v in mine.items()
+                                           if k not in _NOT_IDENTITY)
 
 
 def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> RunResult:

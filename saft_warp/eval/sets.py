@@ -42,6 +42,7 @@ from saft_warp.eval.runs import GtPolicyConfig, load_checkpoint, run_training
 from saft_warp.files import StateFileError, file_digest, load_state, save_state
 from saft_warp.rl import checkpoints
 from saft_warp.rl.config import TrainConfig, from_dict, ppo_settings
+from saft_warp.rl.evalset import save_set
 from saft_warp.rl.ppo import make_runner, runner_config
 from saft_warp.settings import setting
 
@@ -269,23 +270,26 @@ class StateScorer:
             out[start:start + k] = model.reward(self.env.render().pixels)[:k]
         return out.cpu()
 
-    @torch.no_grad()
+    def pixels(self, states: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) reward-model input of ``states`` (normalised as the model's), on the CPU."""
+        return self._after_set(states, lambda: self.env.render().pixels)
+
     def frames(self, states: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) uint8 frames of ``states`` (for pictures and checks), on the CPU."""
+        return self._after_set(states, lambda: self.env.render().rgb)
+
+    def gt_after_set(self, states: torch.Tensor) -> torch.Tensor:
+        """(N,) the env's ground truth right after ``set_state`` (tasks that recompute it there, e.g. Reach)."""
+        return self._after_set(states, self.env.gt_reward)
+
+    @torch.no_grad()
+    def _after_set(self, states: torch.Tensor, read: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """``read()`` of the env after setting each chunk of ``states``, the chunks' rows joined, on the CPU."""
         chunks = []
         for start in range(0, states.shape[0], self.batch):
             k = self._set(states[start:start + self.batch])
-            chunks.append(self.env.render().rgb[:k].cpu().clone())
+            chunks.append(read()[:k].cpu().clone())
         return torch.cat(chunks)
-
-    @torch.no_grad()
-    def gt_after_set(self, states: torch.Tensor) -> torch.Tensor:
-        """(N,) the env's ground truth right after ``set_state`` (tasks that recompute it there, e.g. Reach)."""
-        out = []
-        for start in range(0, states.shape[0], self.batch):
-            k = self._set(states[start:start + self.batch])
-            out.append(self.env.gt_reward()[:k].cpu().clone())
-        return torch.cat(out)
 
     def _check(self, model: Any, states: torch.Tensor) -> None:
         if tuple(model.image_size) != self.key[1] or tuple(model.mean) != self.key[2]:
@@ -328,6 +332,12 @@ class RotationScorer:
         return torch.cat(out).float()
 
     @torch.no_grad()
+    def pixels(self, quats: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) reward-model input of the renders of ``quats``, on the CPU."""
+        return torch.cat([self.scene.render(c.to(self.scene.device)).pixels[: c.shape[0]].cpu().clone()
+                          for c in quats.split(self.batch)])
+
+    @torch.no_grad()
     def frames(self, quats: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) uint8 renders of ``quats``, on the CPU."""
         return torch.cat([self.scene.render(c.to(self.scene.device)).rgb[: c.shape[0]].cpu().clone()
@@ -347,6 +357,14 @@ class ScorerPool:
             scorer_class = RotationScorer if envs.task_config(task).epic_set == "cube_rotations" else StateScorer
             self._scorers[key] = scorer_class.for_model(task, model, self.batch)
         return self._scorers[key]
+
+
+def write_run_set(eval_set: EvalSet, scorer: StateScorer | RotationScorer, path: str | Path) -> Path:
+    """``eval_set`` rendered at ``scorer``'s reward-model input, as a run's EPIC set file (``--epic-set``)."""
+    header = {"task": eval_set.task, "states": len(eval_set), "image_size": list(scorer.key[1]),
+              "mean": list(scorer.key[2]), "std": list(scorer.key[3]),
+              "set": eval_set.meta, "set_path": str(eval_set.path) if eval_set.path else None}
+    return save_set(path, scorer.pixels(eval_set.states), eval_set.gt.float(), header)
 
 
 def epic_report(model: Any, eval_set: EvalSet, scorer: StateScorer) -> dict[str, float]:

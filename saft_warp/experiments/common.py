@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -22,13 +23,15 @@ from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
 from saft_warp.rl import trainer
 from saft_warp.rl.config import TrainConfig, resolve
-from saft_warp.rl.models import saft_budget
+from saft_warp.rl.models import default_vlm, saft_budget
 from saft_warp.rl.trainer import default_threads
 from saft_warp.saft.methods import method, saft_method_of
 
 SIZE_NAMES = ("tiny", "cpu", "quick", "full")
 #: The folder of the committed results; experiments write there only when asked (--out-dir results).
 COMMITTED_RESULTS = "results"
+#: The runs' held-out EPIC sets are drawn from seed + this (the reported set's seed is 0).
+RUN_SET_SEED_OFFSET = 1000
 
 
 def _number_list(kind: type, what: str):
@@ -176,6 +179,7 @@ class Context:
         self._pool: runs.RewardModelPool | None = None
         self._scorers = None
         self._eval_sets: dict[str, sets.EvalSet] = {}
+        self._run_sets: dict[tuple, Path] = {}
         self._gt_policies = self._parse_gt_policies(args.gt_policy)
         self._adapter_lrs = json.loads(Path(args.adapter_lrs).read_text())["chosen_lr"] if args.adapter_lrs else {}
         self.tasks_left_out: list[str] = []
@@ -264,6 +268,8 @@ class Context:
         chosen = self._adapter_lrs.get(spec.task)
         if chosen is not None and "lr" not in spec.fields and method(spec.method).uses_vlm:
             cfg = dataclasses.replace(cfg, lr=float(chosen))
+        if method(spec.method).uses_vlm and "epic_set" not in spec.fields:
+            cfg = dataclasses.replace(cfg, epic_set=str(self.run_epic_set(spec.task, spec.seed, cfg)))
         if spec.fields.get("iterations") is None and self.args.iterations is None and method(spec.method).updates:
             budget = saft_budget(cfg.vlm, spec.task)
             cfg = dataclasses.replace(cfg, iterations=budget or cfg.iterations)
@@ -335,6 +341,34 @@ class Context:
             self._eval_sets[task] = sets.load_or_build(cfg, gt_policy=self._gt_policies.get(task),
                                                        gt_training=size.gt_policy)
         return self._eval_sets[task]
+
+    def run_epic_set(self, task: str, seed: int, cfg: TrainConfig) -> Path:
+        """The held-out EPIC set of (task, seed)'s runs, which their pretraining stop criterion and EPIC curves read:
+        drawn as the reported set is (its halves in proportion, the same gt policy; ReposeCube: cube rotations) but
+        from another seed and ``epic_states`` large, rendered at ``cfg``'s reward-model input. One file per (task,
+        seed, input), shared by every method of the seed; a rerun reuses it."""
+        size = self.size(task)
+        states = cfg.epic_states
+        random_states = round(states * size.eval_random / max(1, size.eval_random + size.eval_policy))
+        set_cfg = sets.EvalSetConfig(task=task, random_states=random_states, policy_states=states - random_states,
+                                     num_envs=size.eval_envs, horizon=size.eval_horizon,
+                                     seed=(seed + RUN_SET_SEED_OFFSET) % (envs.MAX_SEED + 1) or 1,
+                                     device=self.device, cache_dir=str(self.cache_dir), rotations=states)
+        model = self.pool.get(task, default_vlm(cfg.vlm, cfg.vlm_checkpoint), cfg.vlm_checkpoint)
+        input_key = (tuple(model.image_size), tuple(model.mean), tuple(model.std))
+        key = (task, seed, states, input_key)
+        if key not in self._run_sets:
+            heldout = sets.load_or_build(set_cfg, gt_policy=self._gt_policies.get(task), gt_training=size.gt_policy)
+            digest = hashlib.sha256(json.dumps([str(heldout.path), heldout.meta, input_key], sort_keys=True,
+                                               default=str).encode()).hexdigest()[:12]
+            path = self.cache_dir / "run_sets" / f"{task}_n{states}_s{seed}_{digest}.safetensors"
+            if not path.is_file():
+                path.parent.mkdir(parents=True, exist_ok=True)
+                if self._scorers is None:
+                    self._scorers = sets.ScorerPool(size.scorer_batch)
+                sets.write_run_set(heldout, self._scorers.get(task, model), path)
+            self._run_sets[key] = path
+        return self._run_sets[key]
 
     def prepare_eval_sets(self, tasks: list[str]) -> None:
         """Build (or read) the tasks' evaluation sets before any training, so a problem shows at once."""

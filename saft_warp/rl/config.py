@@ -83,7 +83,11 @@ class TrainConfig:
     save_interval: int = setting(50, "checkpoint every K iterations (and at the end)", low=1)
     keep_checkpoints: int = setting(3, "newest checkpoints kept in the run folder (older ones are deleted)", low=1)
     epic_interval: int = setting(10, "EPIC distance on the fixed evaluation set every K iterations (0: never)", low=0)
-    epic_states: int = setting(512, "states in the fixed EPIC evaluation set (random-policy rollout)", low=2)
+    epic_states: int = setting(512, "states in the fixed EPIC evaluation set (a random-policy rollout, "
+                                               "unless --epic-set gives it)", low=2)
+    epic_set: str | None = setting(None, "the EPIC evaluation set as a file (frames at the reward model's input with "
+                                         "their ground truth) instead of a random-policy rollout: the experiments "
+                                         "draw it as the reported EPIC set is, from other seeds")
     resume: str | None = setting(None, "checkpoint file or run folder to continue exactly where it stopped")
     video: bool = setting(False, "write a GIF of a few worlds with the VLM reward drawn over each frame at the end")
     video_worlds: int = setting(4, "worlds in the video", low=1)
@@ -113,6 +117,8 @@ def check(cfg: TrainConfig) -> None:
         raise ValueError(f"--vlm-checkpoint {cfg.vlm_checkpoint}: no such file or folder")
     if cfg.operating_point is not None and not Path(cfg.operating_point).exists():
         raise ValueError(f"--operating-point {cfg.operating_point}: no such checkpoint file or run folder")
+    if cfg.epic_set is not None and cfg.resume is None and not Path(cfg.epic_set).is_file():
+        raise ValueError(f"--epic-set {cfg.epic_set}: no such file")
     if cfg.resume is not None and not Path(cfg.resume).exists():
         raise ValueError(f"--resume {cfg.resume}: no such checkpoint file or run folder")
     if cfg.run_name is not None and (not cfg.run_name or "/" in cfg.run_name or cfg.run_name in (".", "..")):

@@ -2,8 +2,10 @@
 once and kept beside the checkpoints (``eval_set.safetensors``), so that a resumed run scores the same set.
 
 It is held out from everything the run trains on: the run's EPIC curve and the pretraining stop criterion
-(``--pretrain-until-epic``) read it. (The reported EPIC of the experiments uses ``saft_warp.eval.sets``: half
-random, half from a policy trained on the ground truth.)
+(``--pretrain-until-epic``) read it. The reported EPIC of the experiments uses ``saft_warp.eval.sets`` (half
+random, half from a policy trained on the ground truth; ReposeCube: random cube rotations), which ranks models
+differently from a random rollout. So the experiments draw each run's set the same way from other seeds, render it
+at the reward model's input and hand it over as a file (``--epic-set``), which the run copies in here.
 """
 
 from __future__ import annotations
@@ -32,18 +34,36 @@ class RunEvalSet:
     def ready(self) -> bool:
         return self.pixels is not None
 
-    def load_or_collect(self, path: Path, write: bool) -> None:
-        """Read the set from ``path`` if it is there and whole; else collect it (and write it when ``write``)."""
+    def load_or_collect(self, path: Path, write: bool, source: str | Path | None = None) -> None:
+        """Read the set from ``path`` if it is there and whole; else copy it from ``source`` (a set file drawn
+        elsewhere, ``--epic-set``) or, without one, collect it; write it to ``path`` when ``write``."""
         if path.is_file():
             try:
-                saved, _ = load_state(path, FORMAT, self.env.device)
-                self.pixels, self.gt = saved["pixels"], saved["gt"]
+                self.read(path)
                 return
-            except StateFileError:
-                pass  # collected again below: it is a function of the seed
-        self.collect()
+            except (StateFileError, ValueError):
+                pass  # made again below: it is a function of the seed or of the source file
+        if source is not None:
+            self.read(Path(source))
+            header = {"states": self.states, "source": str(source)}
+        else:
+            self.collect()
+            header = {"states": self.states, "seed": self.seed}
         if write:
-            save_state(path, {"pixels": self.pixels, "gt": self.gt}, FORMAT, {"states": self.states, "seed": self.seed})
+            save_set(path, self.pixels, self.gt, header)
+
+    def read(self, path: Path) -> None:
+        """The set of a file (:func:`save_set`); a ValueError if its frames are not this env's reward-model input."""
+        try:
+            saved, _ = load_state(path, FORMAT, self.env.device)
+        except StateFileError as err:
+            raise ValueError(f"EPIC set {err}") from None
+        pixels, gt = saved["pixels"], saved["gt"]
+        want = (3, *self.env.image_size)
+        if pixels.ndim != 4 or tuple(pixels.shape[1:]) != want or gt.shape != pixels.shape[:1] or len(gt) < 2:
+            raise ValueError(f"EPIC set {path}: frames {tuple(pixels.shape)} with ground truth {tuple(gt.shape)}; "
+                             f"this run's reward model takes (N, {', '.join(map(str, want))}) with N >= 2")
+        self.pixels, self.gt, self.states = pixels, gt, int(gt.shape[0])
 
     @torch.no_grad()
     def collect(self) -> None:
@@ -73,3 +93,11 @@ class RunEvalSet:
             return float(epic_distance(scores, self.gt))
         except ValueError:
             return float("nan")
+
+
+def save_set(path: str | Path, pixels: torch.Tensor, gt: torch.Tensor, header: dict | None = None) -> Path:
+    """Write a run's EPIC set: ``pixels`` (N, 3, H, W) at the reward model's input and their ground truth (N,)."""
+    if pixels.ndim != 4 or gt.shape != pixels.shape[:1]:
+        raise ValueError(f"an EPIC set is frames (N, 3, H, W) and ground truth (N,), got {tuple(pixels.shape)} and "
+                         f"{tuple(gt.shape)}")
+    return save_state(path, {"pixels": pixels.contiguous(), "gt": gt.contiguous()}, FORMAT, header)

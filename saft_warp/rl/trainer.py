@@ -211,6 +211,8 @@ class Trainer:
             self.pretrainer = Pretrainer(self.env, self.reward_model, plan, pretrain_cfg, self.rank_seed + 11)
         self.eval_set = RunEvalSet(self.env, cfg.epic_states, cfg.seed + 7, cfg.update_batch) \
             if self.reward_model is not None else None
+        if self.eval_set is not None and cfg.epic_set is not None and self.resume_from is None:
+            self.eval_set.read(Path(cfg.epic_set))  # a file of another input size: refused before the run folder
 
     def _branch_from(self, path: str) -> None:
         """Start from the adapters of another run's checkpoint (its operating point) instead of pretraining: the
@@ -356,7 +358,7 @@ class Trainer:
             elif main:
                 atomic_write_json(self.run_dir / "config.json", dataclasses.asdict(cfg))
             if self.eval_set is not None and (cfg.epic_interval or self.pretrainer is not None):
-                self.eval_set.load_or_collect(self.run_dir / "eval_set.safetensors", write=main)
+                self.eval_set.load_or_collect(self.run_dir / "eval_set.safetensors", write=main, source=cfg.epic_set)
             if self.pretrainer is not None and not self.pretrainer.finished:
                 self._pretrain(writer)
             elif self.reward_model is not None and self.resume_from is None:
