@@ -159,11 +159,15 @@ def test_a_run_saved_before_a_setting_existed_is_the_same_run_at_its_default():
     del saved["epic_set"]  # a config.json written before --epic-set
     assert _same_run(saved, wanted)
     assert not _same_run(saved, dataclasses.replace(wanted, epic_set="heldout.safetensors"))
+    # An EPIC set file counts by its name (what it holds), not by the folder the cache is in.
+    placed = {**saved, "epic_set": "/scratch/cache/run_sets/cartpole_n8_s0_0123abcd.safetensors"}
+    assert _same_run(placed, dataclasses.replace(wanted, epic_set="cache/run_sets/cartpole_n8_s0_0123abcd.safetensors"))
+    assert not _same_run(placed, dataclasses.replace(wanted, epic_set="cache/run_sets/cartpole_n8_s0_ffff.safetensors"))
     assert not _same_run({**saved, "unknown_setting": 1}, wanted)
 
 
 def test_the_runs_read_a_held_out_set_drawn_as_the_reported_one_from_other_seeds(out, cache):
-    from saft_warp.eval import sets
+    from saft_warp.eval import runs, sets
     from saft_warp.files import load_state
     from saft_warp.rl import evalset
 
@@ -179,13 +183,18 @@ def test_the_runs_read_a_held_out_set_drawn_as_the_reported_one_from_other_seeds
         frames, header = load_state(config["epic_set"], evalset.FORMAT)
         drawn = header["set"]["config"]
         assert drawn["seed"] == 1000 + run["seed"] != reported.meta["config"]["seed"]
-        # In the reported set's proportions (half random, half from its gt policy), epic_states large.
-        assert (drawn["random_states"], drawn["policy_states"]) == (4, 4) == (len(frames["gt"]) // 2,) * 2
         assert header["set"]["gt_policy"] == reported.meta["gt_policy"]
         heldout = sets.load_or_build(sets.EvalSetConfig(**drawn), gt_policy=reported.meta["gt_policy"])
+        # In the reported set's proportions of random and gt-policy states, epic_states (8) large.
+        counts = [int((s.source == code).sum()) for s in (heldout, reported) for code in (0, 1)]
+        assert counts[:2] == [4, 4] and counts[2] == counts[3] and len(frames["gt"]) == 8
         assert not (heldout.states[:, None, :] == reported.states[None, :, :]).all(-1).any()  # no state shared
+        # The frames are those states as the reported protocol scores them: a model's rewards on the file's frames
+        # are its rewards on the states re-rendered by the scorer.
+        model = runs.RewardModelPool("cpu").get("cartpole", "tiny-random")
         scorer = sets.StateScorer("cartpole", tuple(header["image_size"]), header["mean"], header["std"], "cpu")
-        assert torch.equal(frames["pixels"], scorer.pixels(heldout.states)) and torch.equal(frames["gt"], heldout.gt)
+        torch.testing.assert_close(model.reward(frames["pixels"]), scorer.rewards(model, heldout.states))
+        assert torch.equal(frames["gt"], heldout.gt)
     assert len(files) == 2
 
 

@@ -139,12 +139,33 @@ def test_a_given_epic_set_is_the_one_the_stop_criterion_reads(tmp_path):
 def test_an_epic_set_of_another_input_size_or_a_missing_one_is_refused(tmp_path, capsys):
     height, width = model().image_size
     path, _, _ = heldout_set_file(tmp_path, (height + 16, width + 16))
-    wrong_size = f"frames (8, 3, {height + 16}, {width + 16}) with ground truth (8,); this run's reward model takes " \
-                 f"(N, 3, {height}, {width})"
-    for given, message in ((path, wrong_size), (tmp_path / "none", "--epic-set")):
+    wrong_size = (f"frames (8, 3, {height + 16}, {width + 16}) torch.float32 with ground truth (8,); this run's "
+                  f"reward model takes float (N, 3, {height}, {width})")
+    for given, message in ((path, wrong_size), (tmp_path / "none", "no such file")):
         with pytest.raises(SystemExit) as exit_info:
             train.main([*SMALL, "--log-dir", str(tmp_path), "--method", "base", "--run-name", "refused",
                         "--pretrain-updates", "1", "--epic-set", str(given)])
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and message in err, err
+    assert not (tmp_path / "refused").exists()
+
+
+def test_an_epic_set_drawn_for_another_task_or_normalisation_is_refused(tmp_path, capsys):
+    from saft_warp.files import load_state, save_state
+    from saft_warp.rl import evalset
+
+    path, _, _ = heldout_set_file(tmp_path, tuple(model().image_size))
+    saved, header = load_state(path, evalset.FORMAT)
+    for key, value, run in (("task", "cartpole", ["--task", "mountaincar"]),
+                            ("mean", [0.0, 0.0, 0.0], [])):
+        other = tmp_path / f"other_{key}.safetensors"
+        save_state(other, saved, evalset.FORMAT, {**header, key: value})
+        with pytest.raises(SystemExit) as exit_info:
+            train.main([*SMALL, "--log-dir", str(tmp_path), "--method", "base", *run, "--run-name", "refused",
+                        "--pretrain-updates", "1", "--epic-set", str(other)])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and f"was drawn with {key} {value}" in err, err
+    with pytest.raises(SystemExit) as exit_info:
+        train.main([*SMALL, "--log-dir", str(tmp_path), "--method", "gt", "--epic-set", str(path)])
+    assert exit_info.value.code == 2 and "--method gt has no reward model" in capsys.readouterr().err
     assert not (tmp_path / "refused").exists()

@@ -30,6 +30,7 @@ from saft_warp.settings import setting
 # Fields that may differ between a saved run and a request for the same run: the length (a longer request
 # resumes the run), how it was resumed, the progress bar, and where the folder is (it may have been moved).
 _NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name", "overwrite", "threads", "keep_checkpoints")
+_BY_FILE_NAME = ("epic_set",)
 
 
 @dataclass
@@ -82,11 +83,16 @@ class ReportingTrainer(Trainer):
 
 
 def _same_run(saved: dict, wanted: TrainConfig) -> bool:
-    # A setting missing from a saved config is one added since: the run had its default.
+    # A setting missing from a saved config is one added since, whose default is the behaviour before it (each new
+    # setting must keep that true). A run's EPIC set file counts by its name, which says what it holds.
     mine = dataclasses.asdict(wanted)
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-    return set(saved) <= set(mine) and all(saved.get(k, defaults[k]) == v for k, v in mine.items()
-                                           if k not in _NOT_IDENTITY)
+
+    def identity(key: str, value: Any) -> Any:
+        return Path(value).name if key in _BY_FILE_NAME and value is not None else value
+
+    return set(saved) <= set(mine) and all(identity(k, saved.get(k, defaults[k])) == identity(k, v)
+                                           for k, v in mine.items() if k not in _NOT_IDENTITY)
 
 
 def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> RunResult:
@@ -244,7 +250,7 @@ class RunSize:
     rlr_windows: int = setting(2, "RLR windows per rollout")
     rlr_window: int | None = setting(None, "RLR window length")
     pbrl_pairs: int = setting(64, "PbRL oracle pairs per rollout")
-    epic_interval: int = setting(10, "the run's own EPIC (random-policy set) every K iterations; 0: never")
+    epic_interval: int = setting(10, "the run's own EPIC (its held-out set, --epic-set) every K iterations; 0: never")
     epic_states: int = setting(512, "states of the run's own EPIC set (checkpoints store their frames)")
     seeds: tuple[int, ...] = setting((0, 1, 2, 3, 4), "seeds per configuration")
     eval_random: int = setting(1000, "evaluation-set states from the random policy")

@@ -21,7 +21,8 @@ from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
-from saft_warp.rl import trainer
+from saft_warp.files import StateFileError, read_header
+from saft_warp.rl import evalset, trainer
 from saft_warp.rl.config import TrainConfig, resolve
 from saft_warp.rl.models import default_vlm, saft_budget
 from saft_warp.rl.trainer import default_threads
@@ -30,8 +31,10 @@ from saft_warp.saft.methods import method, saft_method_of
 SIZE_NAMES = ("tiny", "cpu", "quick", "full")
 #: The folder of the committed results; experiments write there only when asked (--out-dir results).
 COMMITTED_RESULTS = "results"
-#: The runs' held-out EPIC sets are drawn from seed + this (the reported set's seed is 0).
+#: The runs' held-out EPIC sets are drawn from seed + this (the reported set's seeds are 0 and 1).
 RUN_SET_SEED_OFFSET = 1000
+#: Part of a run set file's name: a change to how the files are drawn or rendered is a new file.
+RUN_SET_VERSION = 1
 
 
 def _number_list(kind: type, what: str):
@@ -160,6 +163,18 @@ class PoolStop(trainer.StopRequest):
             for worker in mp.active_children():
                 worker.kill()  # between runs a worker ignores SIGTERM (_pool_worker_init)
         super()._handle(signum, frame)
+
+
+def _run_set_is_whole(path: Path, task: str, input_key: tuple) -> bool:
+    """Whether ``path`` holds a run set of ``task`` rendered for ``input_key`` (image size, mean, std)."""
+    try:
+        header = read_header(path, evalset.FORMAT)
+    except StateFileError:
+        return False
+    image_size, mean, std = input_key
+    expected = {"task": task, "image_size": list(image_size), "mean": [float(v) for v in mean],
+                "std": [float(v) for v in std]}
+    return all(header.get(k) == v for k, v in expected.items())
 
 
 class Context:
@@ -349,20 +364,28 @@ class Context:
         seed, input), shared by every method of the seed; a rerun reuses it."""
         size = self.size(task)
         states = cfg.epic_states
+        heldout_seed = seed + RUN_SET_SEED_OFFSET
+        if heldout_seed + 1 > envs.MAX_SEED:  # the policy half rolls out from the next seed
+            raise ValueError(f"seed {seed}: its held-out EPIC set would be drawn from seeds {heldout_seed} and "
+                             f"{heldout_seed + 1}, past {envs.MAX_SEED}; use seeds below {envs.MAX_SEED - 1000}")
         random_states = round(states * size.eval_random / max(1, size.eval_random + size.eval_policy))
         set_cfg = sets.EvalSetConfig(task=task, random_states=random_states, policy_states=states - random_states,
-                                     num_envs=size.eval_envs, horizon=size.eval_horizon,
-                                     seed=(seed + RUN_SET_SEED_OFFSET) % (envs.MAX_SEED + 1) or 1,
+                                     num_envs=size.eval_envs, horizon=size.eval_horizon, seed=heldout_seed,
                                      device=self.device, cache_dir=str(self.cache_dir), rotations=states)
         model = self.pool.get(task, default_vlm(cfg.vlm, cfg.vlm_checkpoint), cfg.vlm_checkpoint)
         input_key = (tuple(model.image_size), tuple(model.mean), tuple(model.std))
         key = (task, seed, states, input_key)
         if key not in self._run_sets:
             heldout = sets.load_or_build(set_cfg, gt_policy=self._gt_policies.get(task), gt_training=size.gt_policy)
-            digest = hashlib.sha256(json.dumps([str(heldout.path), heldout.meta, input_key], sort_keys=True,
-                                               default=str).encode()).hexdigest()[:12]
+            # Named by what it holds, not by where the cache or the gt policy lie (a run's identity holds the name).
+            drawn = {k: v for k, v in heldout.meta.items() if k != "gt_policy"}
+            if isinstance(drawn.get("config"), dict):
+                drawn["config"] = {k: v for k, v in drawn["config"].items() if k != "cache_dir"}
+            what = {"version": RUN_SET_VERSION, "set": drawn, "input": input_key,
+                    "task_config": repr(dataclasses.asdict(envs.task_config(task)))}
+            digest = hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:12]
             path = self.cache_dir / "run_sets" / f"{task}_n{states}_s{seed}_{digest}.safetensors"
-            if not path.is_file():
+            if not _run_set_is_whole(path, task, input_key):
                 path.parent.mkdir(parents=True, exist_ok=True)
                 if self._scorers is None:
                     self._scorers = sets.ScorerPool(size.scorer_batch)

@@ -117,6 +117,8 @@ def check(cfg: TrainConfig) -> None:
         raise ValueError(f"--vlm-checkpoint {cfg.vlm_checkpoint}: no such file or folder")
     if cfg.operating_point is not None and not Path(cfg.operating_point).exists():
         raise ValueError(f"--operating-point {cfg.operating_point}: no such checkpoint file or run folder")
+    if cfg.epic_set is not None and not method(cfg.method).uses_vlm:
+        raise ValueError(f"--epic-set is the reward model's EPIC set; --method {cfg.method} has no reward model")
     if cfg.epic_set is not None and cfg.resume is None and not Path(cfg.epic_set).is_file():
         raise ValueError(f"--epic-set {cfg.epic_set}: no such file")
     if cfg.resume is not None and not Path(cfg.resume).exists():

@@ -1,5 +1,6 @@
-"""A run's own EPIC evaluation set: frames of a seeded random-policy rollout with their ground truth, collected
-once and kept beside the checkpoints (``eval_set.safetensors``), so that a resumed run scores the same set.
+"""A run's own EPIC evaluation set: frames with their ground truth, from a seeded random-policy rollout or a set
+file (``--epic-set``), made once and kept beside the checkpoints (``eval_set.safetensors``), so that a resumed run
+scores the same set.
 
 It is held out from everything the run trains on: the run's EPIC curve and the pretraining stop criterion
 (``--pretrain-until-epic``) read it. The reported EPIC of the experiments uses ``saft_warp.eval.sets`` (half
@@ -23,12 +24,14 @@ FORMAT = "saft-warp-run-eval-set/1"
 
 
 class RunEvalSet:
-    """``states`` frames of ``env``'s task under random actions, scored by a reward model on demand."""
+    """``states`` frames of ``env``'s task (``task``) under random actions, or read from a set file, scored by a
+    reward model on demand."""
 
-    def __init__(self, env: Any, states: int, seed: int, batch: int) -> None:
-        self.env, self.states, self.seed, self.batch = env, states, seed, batch
+    def __init__(self, env: Any, states: int, seed: int, batch: int, task: str | None = None) -> None:
+        self.env, self.states, self.seed, self.batch, self.task = env, states, seed, batch, task
         self.pixels: torch.Tensor | None = None
         self.gt: torch.Tensor | None = None
+        self.header: dict = {}
 
     @property
     def ready(self) -> bool:
@@ -45,7 +48,7 @@ class RunEvalSet:
                 pass  # made again below: it is a function of the seed or of the source file
         if source is not None:
             self.read(Path(source))
-            header = {"states": self.states, "source": str(source)}
+            header = {**self.header, "states": self.states, "source": str(source)}
         else:
             self.collect()
             header = {"states": self.states, "seed": self.seed}
@@ -55,15 +58,25 @@ class RunEvalSet:
     def read(self, path: Path) -> None:
         """The set of a file (:func:`save_set`); a ValueError if its frames are not this env's reward-model input."""
         try:
-            saved, _ = load_state(path, FORMAT, self.env.device)
+            saved, header = load_state(path, FORMAT, self.env.device)
         except StateFileError as err:
             raise ValueError(f"EPIC set {err}") from None
         pixels, gt = saved["pixels"], saved["gt"]
         want = (3, *self.env.image_size)
-        if pixels.ndim != 4 or tuple(pixels.shape[1:]) != want or gt.shape != pixels.shape[:1] or len(gt) < 2:
-            raise ValueError(f"EPIC set {path}: frames {tuple(pixels.shape)} with ground truth {tuple(gt.shape)}; "
-                             f"this run's reward model takes (N, {', '.join(map(str, want))}) with N >= 2")
-        self.pixels, self.gt, self.states = pixels, gt, int(gt.shape[0])
+        if pixels.ndim != 4 or tuple(pixels.shape[1:]) != want or gt.shape != pixels.shape[:1] or len(gt) < 2 \
+                or not pixels.is_floating_point() or not gt.is_floating_point():
+            raise ValueError(f"EPIC set {path}: frames {tuple(pixels.shape)} {pixels.dtype} with ground truth "
+                             f"{tuple(gt.shape)}; this run's reward model takes float (N, {', '.join(map(str, want))})"
+                             " with N >= 2")
+        # What the file says it was drawn for (the experiments write it) must be this run's task and normalisation.
+        mine = {"task": self.task}
+        if self.env.normalization is not None:
+            mine |= {"mean": [float(v) for v in self.env.normalization[0]],
+                     "std": [float(v) for v in self.env.normalization[1]]}
+        for key, value in mine.items():
+            if value is not None and key in header and header[key] != value:
+                raise ValueError(f"EPIC set {path} was drawn with {key} {header[key]}; this run has {value}")
+        self.pixels, self.gt, self.states, self.header = pixels, gt, int(gt.shape[0]), header
 
     @torch.no_grad()
     def collect(self) -> None:

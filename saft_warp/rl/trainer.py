@@ -209,10 +209,10 @@ class Trainer:
                                 cfg.pretrain_check_every, cfg.pretrain_scaling, tuple(task_cfg.reward_range))
             pretrain_cfg = dataclasses.replace(self.saft_config(), lr=cfg.pretrain_lr)
             self.pretrainer = Pretrainer(self.env, self.reward_model, plan, pretrain_cfg, self.rank_seed + 11)
-        self.eval_set = RunEvalSet(self.env, cfg.epic_states, cfg.seed + 7, cfg.update_batch) \
+        self.eval_set = RunEvalSet(self.env, cfg.epic_states, cfg.seed + 7, cfg.update_batch, cfg.task) \
             if self.reward_model is not None else None
         if self.eval_set is not None and cfg.epic_set is not None and self.resume_from is None:
-            self.eval_set.read(Path(cfg.epic_set))  # a file of another input size: refused before the run folder
+            self.eval_set.read(Path(cfg.epic_set))  # a file for another input or task: refused before the run folder
 
     def _branch_from(self, path: str) -> None:
         """Start from the adapters of another run's checkpoint (its operating point) instead of pretraining: the
