@@ -216,6 +216,18 @@ def test_reposecubes_run_set_is_cube_rotations_like_its_reported_one(tmp_path, c
     assert frames["pixels"].shape == (cfg.epic_states, 3, *ctx.pool.get("repose", "tiny-random").image_size)
 
 
+def test_a_seed_whose_held_out_set_would_overflow_the_seed_range_is_refused_by_name(tmp_path):
+    from saft_warp.experiments.__main__ import build_parser
+    from saft_warp.experiments.common import RUN_SET_SEED_OFFSET, Context
+    from saft_warp.rl.config import TrainConfig
+
+    args = build_parser().parse_args(["epic", "--quick", "--device", "cpu", "--tiny", "--out-dir", str(tmp_path)])
+    ctx = Context("epic", args)
+    seed = envs.MAX_SEED - RUN_SET_SEED_OFFSET  # the policy half would roll out from MAX_SEED + 1
+    with pytest.raises(ValueError, match=f"seed {seed}:.*use seeds below {envs.MAX_SEED - RUN_SET_SEED_OFFSET}"):
+        ctx.run_epic_set("cartpole", seed, TrainConfig(task="cartpole"))
+
+
 def test_gt_worlds_keeps_only_the_plans_runs_at_those_counts():
     ctx = SimpleNamespace(size_name="quick", args=SimpleNamespace(worlds=[1024], num_envs=None, iterations=None,
                                                                    rollout_steps=None))

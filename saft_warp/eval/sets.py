@@ -332,16 +332,18 @@ class RotationScorer:
         return torch.cat(out).float()
 
     @torch.no_grad()
-    def pixels(self, quats: torch.Tensor) -> torch.Tensor:
-        """(N, 3, H, W) reward-model input of the renders of ``quats``, on the CPU."""
-        return torch.cat([self.scene.render(c.to(self.scene.device)).pixels[: c.shape[0]].cpu().clone()
+    def _render_all(self, quats: torch.Tensor, field: str) -> torch.Tensor:
+        # The scene's buffers are reused by the next batch, hence the clone.
+        return torch.cat([getattr(self.scene.render(c.to(self.scene.device)), field)[: c.shape[0]].cpu().clone()
                           for c in quats.split(self.batch)])
 
-    @torch.no_grad()
+    def pixels(self, quats: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) reward-model input of the renders of ``quats``, on the CPU."""
+        return self._render_all(quats, "pixels")
+
     def frames(self, quats: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) uint8 renders of ``quats``, on the CPU."""
-        return torch.cat([self.scene.render(c.to(self.scene.device)).rgb[: c.shape[0]].cpu().clone()
-                          for c in quats.split(self.batch)])
+        return self._render_all(quats, "rgb")
 
 
 class ScorerPool:
