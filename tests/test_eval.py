@@ -313,6 +313,23 @@ def test_cli_epic_takes_a_saved_adapter_folder(shared, gt_checkpoint, saft_run, 
     assert folder["epic"] == pytest.approx(run["epic"], abs=1e-6)  # the same adapters, two ways to pass them
 
 
+def test_cli_floor_writes_the_one_frame_floor_of_epics_set(shared, gt_checkpoint, tmp_path, capsys):
+    from saft_warp.eval import floor
+
+    es = tiny_set(shared, gt_checkpoint)  # the set `epic` reads with the same flags
+    argv = ["floor", "--task", "cartpole", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path), "--cache-dir",
+            str(shared / "cache"), "--gt-policy", str(gt_checkpoint), "--random-states", "12", "--policy-states",
+            "12", "--num-envs", "4", "--horizon", "8"]
+    assert eval_cli.main(argv) == 0
+    data = json.loads((tmp_path / "eval" / "floor_cartpole.json").read_text())
+    expected = floor.frame_floor(floor.visible_features("cartpole", es.states), es.gt)
+    assert data["floor"] == pytest.approx(expected["floor"]) and data["states"] == 24
+    assert set(data["by_k"]) == {"5", "10"}  # k up to half the states
+    assert set(data["halves"]) == {"random", "policy"} and data["eval_set"]["path"] == str(es.path)
+    assert "angle" in data["visible"]
+    assert "(cached" in capsys.readouterr().out
+
+
 def test_cli_landscape_writes_the_figure(shared, saft_run, tmp_path):
     import imageio.v2 as imageio
 
@@ -344,6 +361,8 @@ def test_cli_cartpole_landscape_is_the_pole_profile_before_and_after(shared, saf
     (["epic", "--task", "cartpole", "--device", "tpu"], "--device must be"),
     (["landscape", "--task", "mountaincar"], "defined for reach and cartpole"),
     (["epic"], "--task"),
+    (["floor", "--task", "reach"], "invalid choice: 'reach'"),
+    (["floor", "--task", "cartpole", "--vlm", "ViT-B-16"], "unrecognized arguments: --vlm"),
 ])
 def test_cli_misuse_is_one_line_with_status_2(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:

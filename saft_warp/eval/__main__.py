@@ -2,6 +2,7 @@
 
     python -m saft_warp.eval epic --task cartpole --vlm ViT-B-16 [--adapter PATH] [--gt-policy PATH]
     python -m saft_warp.eval landscape --task reach|cartpole [--before PATH] [--after PATH]
+    python -m saft_warp.eval floor --task cartpole|mountaincar [--gt-policy PATH]
 
 ``epic``: the EPIC distance of a reward model (the base model, or with the adapters of ``--adapter``: a saved
 adapter folder, a training checkpoint or a run folder) to the ground truth, with the paper's protocol: 2,000
@@ -16,6 +17,11 @@ ground truth, as one PNG (``OUT_DIR/landscape/landscape_reach.png``, numbers in 
 ``landscape --task cartpole``: the reward over the pole angle (cart centred, at rest), before and after SAFT, with
 each model's upright margin (mean reward within 12 degrees of upright minus outside) and left-right asymmetry
 (``landscape_cartpole.png`` and ``.json``); the ground truth, -omega^2, is 0 at rest at every angle.
+
+``floor``: the smallest EPIC distance any reward that sees one frame can reach on the same evaluation set as
+``epic``'s, estimated from the states alone (``saft_warp.eval.floor``): CartPole's ground truth is the pole's
+angular velocity and MountainCar's holds the action cost, neither of which a frame shows. Writes
+``OUT_DIR/eval/floor_<task>.json``; no reward model is loaded.
 
 ``--tiny``: the tiny-random model and minute-sized sets and runs (CPU smoke); ``--quick``: one-GPU sizes.
 Misuse exits with status 2 and a one-line message.
@@ -34,26 +40,39 @@ from typing import Any
 import warp as wp
 
 from saft_warp import devices, envs
-from saft_warp.eval import landscape, results, runs, sets
+from saft_warp.eval import floor, landscape, results, runs, sets
 from saft_warp.rl import checkpoints
 from saft_warp.rl.models import default_vlm
 from saft_warp.settings import OneLineParser
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, model: bool = True) -> None:
     p.add_argument("--tiny", action="store_true", help="tiny-random model, minute-sized sets and runs (CPU smoke; "
                                                       "overrides --quick)")
     p.add_argument("--quick", action="store_true", help="one-GPU sizes (minutes)")
-    p.add_argument("--vlm", default=None, help="reward model: open_clip name[:tag], 'tiny-random' or 'auto' "
-                                              "(default: auto; tiny-random with --tiny)")
-    p.add_argument("--vlm-checkpoint", default=None, help="local open_clip weights file or folder for --vlm")
-    p.add_argument("--alpha", type=float, default=0.0, help="goal-baseline regularisation of the base model")
+    if model:
+        p.add_argument("--vlm", default=None, help="reward model: open_clip name[:tag], 'tiny-random' or 'auto' "
+                                                  "(default: auto; tiny-random with --tiny)")
+        p.add_argument("--vlm-checkpoint", default=None, help="local open_clip weights file or folder for --vlm")
+        p.add_argument("--alpha", type=float, default=0.0, help="goal-baseline regularisation of the base model")
+        p.add_argument("--batch", type=int, default=None, help="states rendered and scored at once")
+    else:
+        p.set_defaults(vlm=None, vlm_checkpoint=None, alpha=0.0, batch=None)
     p.add_argument("--device", default="auto", help="cuda:0, cpu or auto")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluation set (and of runs trained here)")
-    p.add_argument("--batch", type=int, default=None, help="states rendered and scored at once")
     p.add_argument("--out-dir", default="runs/eval", help="where result files go")
     p.add_argument("--cache-dir", default=None,
                    help="evaluation sets and helper runs (default: OUT_DIR/eval/cache, git-ignored)")
+
+
+def _set_options(p: argparse.ArgumentParser) -> None:
+    """How the evaluation set of ``epic`` and ``floor`` is collected."""
+    p.add_argument("--gt-policy", default=None, help="--method gt checkpoint (file or run folder) for the "
+                                                     "policy half (default: train a short one)")
+    p.add_argument("--random-states", type=int, default=None, help="states from the random policy (1000)")
+    p.add_argument("--policy-states", type=int, default=None, help="states from the gt policy (1000)")
+    p.add_argument("--num-envs", type=int, default=None, help="worlds rolled out while collecting")
+    p.add_argument("--horizon", type=int, default=None, help="steps per half (default: one episode)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,14 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
     epic = sub.add_parser("epic", help="EPIC distance of a reward model to the ground truth (paper's protocol)")
     epic.add_argument("--task", required=True, choices=envs.tasks())
     epic.add_argument("--adapter", default=None, help="saved adapter folder, training checkpoint or run folder")
-    epic.add_argument("--gt-policy", default=None, help="--method gt checkpoint (file or run folder) for the "
-                                                        "policy half (default: train a short one)")
-    epic.add_argument("--random-states", type=int, default=None, help="states from the random policy (1000)")
-    epic.add_argument("--policy-states", type=int, default=None, help="states from the gt policy (1000)")
-    epic.add_argument("--num-envs", type=int, default=None, help="worlds rolled out while collecting")
-    epic.add_argument("--horizon", type=int, default=None, help="steps per half (default: one episode)")
+    _set_options(epic)
     epic.add_argument("--name", default=None, help="result file name (default: epic_<task>)")
     _common(epic)
+    low = sub.add_parser("floor", help="the lowest EPIC a reward of one frame can reach on epic's set (no model)")
+    low.add_argument("--task", required=True, choices=tuple(floor.VISIBLE_FEATURES))
+    _set_options(low)
+    low.add_argument("--name", default=None, help="result file name (default: floor_<task>)")
+    _common(low, model=False)
     land = sub.add_parser("landscape", help="Reach's reward over end-effector xy (Figure 7), or CartPole's over the "
                                             "pole angle, before/after SAFT")
     land.add_argument("--task", default="reach", help="reach (end-effector xy around the goal) or cartpole (the pole "
@@ -127,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "epic":
             run_epic(args)
+        elif args.command == "floor":
+            run_floor(args)
         else:
             run_landscape(args)
     except (ValueError, FileNotFoundError, checkpoints.CheckpointError) as err:
@@ -140,8 +161,8 @@ def _vlm_name(args: argparse.Namespace) -> str:
     return default_vlm(args.vlm, args.vlm_checkpoint)
 
 
-def run_epic(args: argparse.Namespace) -> dict:
-    started = time.time()
+def _eval_set(args: argparse.Namespace) -> sets.EvalSet:
+    """The evaluation set of ``epic`` and ``floor`` (the paper's protocol at the size's counts)."""
     size = runs.size_named(_size(args)).for_task(args.task)
     cfg = sets.EvalSetConfig(
         task=args.task, random_states=size.eval_random if args.random_states is None else args.random_states,
@@ -149,7 +170,29 @@ def run_epic(args: argparse.Namespace) -> dict:
         num_envs=args.num_envs or size.eval_envs, horizon=args.horizon or size.eval_horizon, seed=args.seed,
         device=args.device, cache_dir=args.cache_dir)
     gt_training = runs.GtPolicyConfig(**{**vars(size.gt_policy), "seed": args.seed})
-    eval_set = sets.load_or_build(cfg, gt_policy=args.gt_policy, gt_training=gt_training)
+    return sets.load_or_build(cfg, gt_policy=args.gt_policy, gt_training=gt_training)
+
+
+def run_floor(args: argparse.Namespace) -> dict:
+    started = time.time()
+    eval_set = _eval_set(args)
+    report = floor.floor_report(args.task, eval_set)
+    halves = ", ".join(f"{name} half {h['floor']:.4f}" for name, h in report["halves"].items())
+    print(f"EPIC floor of a one-frame reward, {args.task}: {report['floor']:.4f} over {report['states']} states"
+          f"{' (' + halves + ')' if halves else ''}", flush=True)
+    payload = {"task": args.task, **report, "neighbours": list(floor.NEIGHBOURS),
+               "visible": floor.VISIBLE_FEATURES[args.task].__doc__ or "", "eval_set": {"path": eval_set.path,
+                                                                                          **eval_set.meta},
+               **results.provenance(args.device, [args.seed], started, args.prog, args.argv)}
+    path = results.write_json(Path(args.out_dir) / "eval" / f"{args.name or 'floor_' + args.task}.json", payload)
+    print(f"wrote {path}", flush=True)
+    return payload
+
+
+def run_epic(args: argparse.Namespace) -> dict:
+    started = time.time()
+    size = runs.size_named(_size(args)).for_task(args.task)
+    eval_set = _eval_set(args)
     pool = runs.RewardModelPool(args.device)
     vlm = _vlm_name(args)
     if args.adapter:
