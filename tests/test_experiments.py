@@ -105,6 +105,9 @@ def test_epic_table_has_before_and_after_for_each_seed(out, cache):
     assert header[2:4] == ["ours before", "ours after"] and header[6:8] == ["paper before", "paper after"]
     row = data["table"]["rows"][0]
     assert "±" in row[3] and row[6:8] == ["0.4306", "0.2782"]  # mean ± std over the two seeds; the paper's Table 2
+    # The one-frame floor of the reported set: CartPole's ground truth is an angular velocity, which no frame shows.
+    assert header[-1] == "one-frame floor" and row[-1] == f"{data['floor']['cartpole']['floor']:.4f}"
+    assert 0.0 < data["floor"]["cartpole"]["floor"] <= 1.0 and data["floor"]["cartpole"]["states"] == 16
     # Before is the shared operating point: one per seed, which the SAFT run branched from.
     points = {Path(r["fields"]["operating_point"]).name for r in data["runs"]}
     assert points == {"cartpole_base_point_s0", "cartpole_base_point_s1"}

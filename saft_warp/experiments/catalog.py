@@ -19,7 +19,7 @@ import open_clip
 
 from saft_warp import envs
 from saft_warp.envs.task import PPO_PRESETS
-from saft_warp.eval import results
+from saft_warp.eval import floor, results
 from saft_warp.experiments import learning
 from saft_warp.saft.methods import METHODS
 from saft_warp.vlm import ALIASES, BACKBONES, DEFAULT_PRETRAINED
@@ -129,8 +129,10 @@ def epic(ctx: Context) -> None:
     ctx.prepare_eval_sets(tasks)
     plan = ctx.branched([RunSpec(t, saft_method(t), s) for t in tasks for s in seeds])
     done = ctx.train_all(plan)
-    records, rows, bars = [], [], []
+    records, rows, bars, floors = [], [], [], {}
     for task in tasks:
+        # The lowest EPIC any reward of one frame can reach on the reported set (0 where the ground truth is in view).
+        floors[task] = floor.floor_report(task, ctx.eval_set(task)) if task in floor.VISIBLE_FEATURES else None
         before, after = [], []
         for spec, r in zip(plan, done):
             if spec.task != task:
@@ -147,7 +149,8 @@ def epic(ctx: Context) -> None:
         lower = math.isfinite(m_after) and len(after) > 1 and m_after + s_after < m_before
         rows.append([task, saft_method(task), pm(before), pm(after), pm([100 * r for r in reduction], 3) + " %",
                      ("yes" if lower else "no") if len(after) > 1 else "n/a (1 seed)", f"{paper[0]:.4f}", f"{paper[1]:.4f}",
-                     f"{100 * (paper[0] - paper[1]) / paper[0]:.0f} %", len(seeds), len(ctx.eval_set(task))])
+                     f"{100 * (paper[0] - paper[1]) / paper[0]:.0f} %", len(seeds), len(ctx.eval_set(task)),
+                     f"{floors[task]['floor']:.4f}" if floors[task] else "0 (in view)"])
         bars.append((task, mean_std(before), mean_std(after)))
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.8), constrained_layout=True)
     xs = range(len(bars))
@@ -156,16 +159,22 @@ def epic(ctx: Context) -> None:
     paper = [PAPER_EPIC.get(b[0], (math.nan, math.nan)) for b in bars]
     ax.scatter([x - 0.18 for x in xs], [p[0] for p in paper], marker="x", color="black", zorder=3, label="paper")
     ax.scatter([x + 0.18 for x in xs], [p[1] for p in paper], marker="x", color="black", zorder=3)
+    floor_label = "one-frame floor"
+    for x, b in zip(xs, bars):
+        if floors[b[0]]:
+            ax.hlines(floors[b[0]]["floor"], x - 0.4, x + 0.4, colors="grey", linestyles="dashed", label=floor_label)
+            floor_label = None  # one legend entry
     ax.set_xticks(list(xs), [b[0] for b in bars])
     ax.set_ylim(0, 1.15)
     ax.set_ylabel("EPIC distance to the ground truth (lower is better)")
     ax.legend(loc="upper center", ncol=3, fontsize=8)
     ax.set_title(f"EPIC distance before and after SAFT ({ctx.vlm}; mean and std over {len(seeds)} seeds)")
     header = ["task", "SAFT", "ours before", "ours after", "ours relative reduction", "after + std < before",
-              "paper before", "paper after", "paper reduction", "seeds", "states"]
-    ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows},
+              "paper before", "paper after", "paper reduction", "seeds", "states", "one-frame floor"]
+    ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows}, "floor": floors,
                "note": "ours: mean ± one standard deviation over seeds; adapter lr per task: "
-                       f"{ctx.adapter_lr_source()}; no setting was chosen on a reported seed"},
+                       f"{ctx.adapter_lr_source()}; no setting was chosen on a reported seed; one-frame floor: the "
+                       "lowest EPIC any reward of one frame can reach on the set (saft_warp.eval.floor)"},
               fig, results.markdown_table(header, rows), seeds)
 
 
