@@ -322,9 +322,11 @@ def test_cli_floor_writes_the_one_frame_floor_of_epics_set(shared, gt_checkpoint
             "12", "--num-envs", "4", "--horizon", "8"]
     assert eval_cli.main(argv) == 0
     data = json.loads((tmp_path / "eval" / "floor_cartpole.json").read_text())
-    expected = floor.frame_floor(floor.visible_features("cartpole", es.states), es.gt)
+    assert es.rollout is not None and es.rollout.shape == (24,) and int(es.rollout.max()) < 4  # worlds 0-3
+    expected = floor.floor_report("cartpole", es)
     assert data["floor"] == pytest.approx(expected["floor"]) and data["states"] == 24
-    assert set(data["by_k"]) == {"5", "10"}  # k up to half the states
+    assert data["split_by"] == "rollout" and data["by_k"] == pytest.approx({str(k): v for k, v in
+                                                                            expected["by_k"].items()})
     assert set(data["halves"]) == {"random", "policy"} and data["eval_set"]["path"] == str(es.path)
     assert "angle" in data["visible"]
     assert "(cached" in capsys.readouterr().out
@@ -362,6 +364,7 @@ def test_cli_cartpole_landscape_is_the_pole_profile_before_and_after(shared, saf
     (["landscape", "--task", "mountaincar"], "defined for reach and cartpole"),
     (["epic"], "--task"),
     (["floor", "--task", "reach"], "invalid choice: 'reach'"),
+    (["floor", "--task", "cartpole", "--random-states", "3", "--policy-states", "4"], "at least 8 states"),
     (["floor", "--task", "cartpole", "--vlm", "ViT-B-16"], "unrecognized arguments: --vlm"),
 ])
 def test_cli_misuse_is_one_line_with_status_2(argv, message, capsys):

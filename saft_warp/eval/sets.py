@@ -2,9 +2,9 @@
 
 An evaluation set is N states of a task with their ground-truth rewards: half from rollouts of a random policy
 (uniform actions in [-1, 1]), half from rollouts of a policy trained on the ground truth (a ``--method gt`` run
-of the main job), 2,000 states in all. Only states and rewards are stored (a few hundred kB), so the cache is
-independent of any model's input size: frames are re-rendered from the states with ``env.set_state`` at the
-resolution and normalisation of whichever reward model is scored (:class:`StateScorer`).
+of the main job), 2,000 states in all. Only states, rewards and each state's world are stored (a few hundred
+kB), so the cache is independent of any model's input size: frames are re-rendered from the states with
+``env.set_state`` at the resolution and normalisation of whichever reward model is scored (:class:`StateScorer`).
 
     es = load_or_build(EvalSetConfig(task="cartpole"), gt_policy="runs/cartpole_gt/checkpoint_200.pt")
     scorer = StateScorer("cartpole", model, device="cuda:0")
@@ -94,6 +94,9 @@ class EvalSet:
     """How the set was made (config, gt policy, cache key)."""
     path: Path | None = None
     """The cache file it was read from or written to."""
+    rollout: torch.Tensor | None = None
+    """(N,) int32: the world each state was rolled out in, within its source (states of one world are correlated
+    in time); None for ReposeCube's rotations and for sets cached before it was recorded."""
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -103,10 +106,11 @@ class EvalSet:
 # Collection
 # ----------------------------------------------------------------------------------------------------------------
 @torch.no_grad()
-def collect(env: Any, policy: Callable[[Any], torch.Tensor], count: int, horizon: int, seed: int) -> tuple:
+def collect(env: Any, policy: Callable[[Any], torch.Tensor], count: int, horizon: int, seed: int,
+            worlds: bool = False) -> tuple:
     """Roll ``env`` out under ``policy`` for ``horizon`` steps from a reset with ``seed`` and draw ``count`` states
-    (with their ground truth) uniformly among the consistent (world, step) pairs. Buffers are preallocated on the
-    env's device; the only host loop is over steps."""
+    (with their ground truth) uniformly among the consistent (world, step) pairs; ``worlds``: also the world of
+    each. Buffers are preallocated on the env's device; the only host loop is over steps."""
     n, device = env.num_envs, env.device
     states = torch.empty((horizon, n, env.state_dim), dtype=torch.float32, device=device)
     rewards = torch.empty((horizon, n), dtype=torch.float32, device=device)
@@ -124,7 +128,8 @@ def collect(env: Any, policy: Callable[[Any], torch.Tensor], count: int, horizon
     gen = torch.Generator(device=device)
     gen.manual_seed(seed)
     pick = index[torch.randperm(index.numel(), generator=gen, device=device)[:count]]
-    return states.flatten(0, 1)[pick].cpu(), rewards.flatten()[pick].cpu()
+    picked = states.flatten(0, 1)[pick].cpu(), rewards.flatten()[pick].cpu()
+    return (*picked, (pick % n).to(torch.int32).cpu()) if worlds else picked
 
 
 def random_policy(env: Any, seed: int) -> Callable[[Any], torch.Tensor]:
@@ -193,7 +198,7 @@ def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
         try:
             data, meta = load_state(path, CACHE_FORMAT)
             print(f"  evaluation set: {path} (cached, {data['states'].shape[0]} states)", flush=True)
-            return EvalSet(cfg.task, data["states"], data["gt"], data["source"], meta, path)
+            return EvalSet(cfg.task, data["states"], data["gt"], data["source"], meta, path, data.get("rollout"))
         except StateFileError as err:
             print(f"  evaluation set: {err}; collecting it again", flush=True)
 
@@ -202,19 +207,20 @@ def load_or_build(cfg: EvalSetConfig, gt_policy: str | Path | None = None,
     policy = load_gt_policy(policy_path, env, cfg.task) if cfg.policy_states else None
     parts = []
     if cfg.random_states:
-        parts.append((*collect(env, random_policy(env, cfg.seed), cfg.random_states, horizon, cfg.seed),
-                      SOURCE_RANDOM))
+        parts.append((*collect(env, random_policy(env, cfg.seed), cfg.random_states, horizon, cfg.seed,
+                               worlds=True), SOURCE_RANDOM))
     if policy is not None:
-        parts.append((*collect(env, policy, cfg.policy_states, horizon, cfg.seed + 1), SOURCE_POLICY))
+        parts.append((*collect(env, policy, cfg.policy_states, horizon, cfg.seed + 1, worlds=True), SOURCE_POLICY))
     states = torch.cat([p[0] for p in parts])
     gt = torch.cat([p[1] for p in parts])
-    source = torch.cat([torch.full((p[0].shape[0],), p[2], dtype=torch.int8) for p in parts])
+    rollout = torch.cat([p[2] for p in parts])
+    source = torch.cat([torch.full((p[0].shape[0],), p[3], dtype=torch.int8) for p in parts])
     meta = {"config": dataclasses.asdict(cfg), "horizon": horizon, "version": CACHE_VERSION,
             "gt_policy": str(policy_path) if policy_path else None, "gt_policy_hash": policy_key}
     path.parent.mkdir(parents=True, exist_ok=True)
-    save_state(path, {"states": states, "gt": gt, "source": source}, CACHE_FORMAT, meta)
+    save_state(path, {"states": states, "gt": gt, "source": source, "rollout": rollout}, CACHE_FORMAT, meta)
     print(f"  evaluation set: {path} ({len(states)} states collected)", flush=True)
-    return EvalSet(cfg.task, states, gt, source, meta, path)
+    return EvalSet(cfg.task, states, gt, source, meta, path, rollout)
 
 
 def _cube_rotations(cfg: EvalSetConfig, count: int) -> EvalSet:

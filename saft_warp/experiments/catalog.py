@@ -127,12 +127,13 @@ def epic(ctx: Context) -> None:
     tasks = ctx.tasks(["cartpole"], ALL_TASKS, ALL_TASKS)
     seeds = ctx.seeds(5)
     ctx.prepare_eval_sets(tasks)
+    # The lowest EPIC any reward of one frame can reach on each reported set (None where the ground truth is in
+    # view), before training, so that a set too small for it costs nothing.
+    floors = {task: _floor_or_none(task, ctx) for task in tasks}
     plan = ctx.branched([RunSpec(t, saft_method(t), s) for t in tasks for s in seeds])
     done = ctx.train_all(plan)
-    records, rows, bars, floors = [], [], [], {}
+    records, rows, bars = [], [], []
     for task in tasks:
-        # The lowest EPIC any reward of one frame can reach on the reported set (0 where the ground truth is in view).
-        floors[task] = floor.floor_report(task, ctx.eval_set(task)) if task in floor.VISIBLE_FEATURES else None
         before, after = [], []
         for spec, r in zip(plan, done):
             if spec.task != task:
@@ -150,7 +151,7 @@ def epic(ctx: Context) -> None:
         rows.append([task, saft_method(task), pm(before), pm(after), pm([100 * r for r in reduction], 3) + " %",
                      ("yes" if lower else "no") if len(after) > 1 else "n/a (1 seed)", f"{paper[0]:.4f}", f"{paper[1]:.4f}",
                      f"{100 * (paper[0] - paper[1]) / paper[0]:.0f} %", len(seeds), len(ctx.eval_set(task)),
-                     f"{floors[task]['floor']:.4f}" if floors[task] else "0 (in view)"])
+                     _floor_cell(task, floors[task])])
         bars.append((task, mean_std(before), mean_std(after)))
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.8), constrained_layout=True)
     xs = range(len(bars))
@@ -161,7 +162,7 @@ def epic(ctx: Context) -> None:
     ax.scatter([x + 0.18 for x in xs], [p[1] for p in paper], marker="x", color="black", zorder=3)
     floor_label = "one-frame floor"
     for x, b in zip(xs, bars):
-        if floors[b[0]]:
+        if floors[b[0]] and math.isfinite(floors[b[0]]["floor"]):
             ax.hlines(floors[b[0]]["floor"], x - 0.4, x + 0.4, colors="grey", linestyles="dashed", label=floor_label)
             floor_label = None  # one legend entry
     ax.set_xticks(list(xs), [b[0] for b in bars])
@@ -176,6 +177,22 @@ def epic(ctx: Context) -> None:
                        f"{ctx.adapter_lr_source()}; no setting was chosen on a reported seed; one-frame floor: the "
                        "lowest EPIC any reward of one frame can reach on the set (saft_warp.eval.floor)"},
               fig, results.markdown_table(header, rows), seeds)
+
+
+def _floor_or_none(task: str, ctx: Context) -> dict | None:
+    if task not in floor.VISIBLE_FEATURES:
+        return None
+    try:
+        return floor.floor_report(task, ctx.eval_set(task))
+    except ValueError as err:  # a set too small to split (a smoke size)
+        print(f"  {task}: no one-frame floor ({err})", flush=True)
+        return {"floor": math.nan, "error": str(err)}
+
+
+def _floor_cell(task: str, report: dict | None) -> str:
+    if report is None:
+        return "0 (in view)"
+    return "n/a" if not math.isfinite(report["floor"]) else f"{report['floor']:.4f}"
 
 
 def labels(ctx: Context) -> None:
