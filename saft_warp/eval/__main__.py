@@ -183,7 +183,10 @@ def run_floor(args: argparse.Namespace) -> dict:
     report = floor.floor_report(args.task, eval_set)
     halves = ", ".join(f"{name} half {h['floor']:.4f}" for name, h in report["halves"].items())
     print(f"EPIC floor of a one-frame reward, {args.task}: {report['floor']:.4f} over {report['states']} states"
-          f"{' (' + halves + ')' if halves else ''}", flush=True)
+          f"{' (' + halves + ')' if halves else ''}, split by {report['split_by']}", flush=True)
+    if report["split_by"] == "state":
+        print("  this set was cached without its rollouts, so states of one rollout may inform each other: the "
+              "floor reads low; remove the cached file to collect it again with them", flush=True)
     payload = {"task": args.task, **report, "neighbours": list(floor.NEIGHBOURS),
                "visible": floor.VISIBLE_FEATURES[args.task].__doc__ or "", "eval_set": {"path": eval_set.path,
                                                                                           **eval_set.meta},
