@@ -76,7 +76,8 @@ def test_states_that_copy_their_rollout_fool_a_split_by_state_but_not_one_by_rol
 def test_cartpole_frames_show_the_cart_and_the_pole_angle_not_their_velocities():
     states = torch.tensor([[0.3, 0.5, 0.0, 0.0], [0.3, 0.5 + 2 * math.pi, -4.0, 9.0], [0.3, -0.5, 0.0, 0.0]])
     features = floor.visible_features("cartpole", states)
-    torch.testing.assert_close(features[0], features[1], atol=1e-6, rtol=0)  # velocities and a full turn of the pole: same frame
+    # Velocities and a full turn of the pole: the same frame.
+    torch.testing.assert_close(features[0], features[1], atol=1e-6, rtol=0)
     assert not torch.allclose(features[0], features[2])
 
 

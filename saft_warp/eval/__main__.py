@@ -125,8 +125,8 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if out.exists() and not out.is_dir():
         parser.error(f"--out-dir {args.out_dir} is a file, not a folder")
     if args.command == "floor" and args.random_states is not None and args.policy_states is not None and \
-            args.random_states + args.policy_states < 4 * min(floor.NEIGHBOURS):
-        parser.error(f"floor: at least {4 * min(floor.NEIGHBOURS)} states are needed (--random-states plus "
+            args.random_states + args.policy_states < floor.MIN_STATES:
+        parser.error(f"floor: at least {floor.MIN_STATES} states are needed (--random-states plus "
                      f"--policy-states), got {args.random_states + args.policy_states}")
     if args.command == "landscape" and args.task not in LANDSCAPE_TASKS:
         parser.error(f"the landscape is defined for {' and '.join(LANDSCAPE_TASKS)} (end-effector xy around the goal; "

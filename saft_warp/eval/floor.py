@@ -32,6 +32,9 @@ from saft_warp.eval.sets import SOURCE_POLICY, SOURCE_RANDOM, EvalSet
 NEIGHBOURS = (2, 5, 10, 25, 50)
 #: Random half-splits each estimate is averaged over (fewer: noisier).
 SPLITS = 8
+#: The fewest states a floor is estimated from: a split by rollout leaves about a quarter of them in a half, which
+#: must hold the smallest k.
+MIN_STATES = 4 * min(NEIGHBOURS)
 
 
 def _cartpole_visible(states: torch.Tensor) -> torch.Tensor:
@@ -144,7 +147,7 @@ def floor_report(task: str, eval_set: EvalSet, neighbours: tuple[int, ...] = NEI
     report["halves"] = {}
     for name, code in (("random", SOURCE_RANDOM), ("policy", SOURCE_POLICY)):
         mask = eval_set.source == code
-        if int(mask.sum()) >= 4 * min(neighbours):  # enough for a split by rollout to fit the smallest k
+        if int(mask.sum()) >= 4 * min(neighbours):  # as MIN_STATES, for these neighbours
             report["halves"][name] = frame_floor(features[mask], eval_set.gt[mask], neighbours, splits, seed,
                                                  None if groups is None else groups[mask])
     return report

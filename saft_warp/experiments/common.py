@@ -367,7 +367,8 @@ class Context:
         heldout_seed = seed + RUN_SET_SEED_OFFSET
         if heldout_seed + 1 > envs.MAX_SEED:  # the policy half rolls out from the next seed
             raise ValueError(f"seed {seed}: its held-out EPIC set would be drawn from seeds {heldout_seed} and "
-                             f"{heldout_seed + 1}, past {envs.MAX_SEED}; use seeds below {envs.MAX_SEED - RUN_SET_SEED_OFFSET}")
+                             f"{heldout_seed + 1}, past {envs.MAX_SEED}; use seeds below "
+                             f"{envs.MAX_SEED - RUN_SET_SEED_OFFSET}")
         random_states = round(states * size.eval_random / max(1, size.eval_random + size.eval_policy))
         set_cfg = sets.EvalSetConfig(task=task, random_states=random_states, policy_states=states - random_states,
                                      num_envs=size.eval_envs, horizon=size.eval_horizon, seed=heldout_seed,
