@@ -133,6 +133,26 @@ def test_eval_set_is_cached_and_reused(shared, gt_checkpoint, monkeypatch):
     assert other.path != first.path and not torch.equal(other.states, first.states)
 
 
+def test_a_cached_gt_policy_trained_on_another_device_is_reused_for_the_policy_half(tmp_path, monkeypatch):
+    # As a seed built on a CPU reaches a GPU machine: the cached gt policy's config names another device.
+    policy = sets.GtPolicyConfig(iterations=2, num_envs=4, rollout_steps=4, hidden="16,16")
+    first = sets.train_gt_policy("cartpole", policy, DEVICE, tmp_path)
+    config = first.parent / "config.json"
+    config.write_text(config.read_text().replace(f'"device": "{DEVICE}"', '"device": "cuda:7"'))
+    before = first.read_bytes()
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished gt policy was trained again")
+
+    monkeypatch.setattr(runs, "_train", no_training)
+    assert sets.train_gt_policy("cartpole", policy, DEVICE, tmp_path) == first and first.read_bytes() == before
+    # A run of the experiments is its device's: the same folder asked for as a training run is not reused.
+    cfg = TrainConfig(task="cartpole", method="gt", iterations=2, num_envs=4, rollout_steps=4, hidden="16,16",
+                      device=DEVICE, log_dir=str(first.parent.parent), run_name=first.parent.name, epic_interval=0,
+                      save_interval=2, quiet=True)
+    assert runs.finished_run(cfg) is None and runs.finished_run(cfg, any_device=True).final_checkpoint == first
+
+
 def test_mountaincar_set_ground_truth_is_position_minus_action_cost(shared):
     cfg = sets.EvalSetConfig(task="mountaincar", random_states=20, policy_states=0, num_envs=4, horizon=10,
                              device=DEVICE, cache_dir=str(shared / "cache"))

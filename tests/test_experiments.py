@@ -153,6 +153,46 @@ def test_finished_runs_are_reused(out, cache, capsys):
     assert "pretraining updates, then" in text and "replacing" not in text and "iteration 1/" not in text
 
 
+def test_a_rerun_takes_finished_runs_without_starting_worker_processes(out, cache, monkeypatch, capsys):
+    from saft_warp.experiments import common
+
+    smoke("averaging", out, cache)  # finished (test_finished_runs_are_reused may have made them already)
+
+    def no_pool(*a, **k):
+        raise AssertionError("a worker pool was started for runs that were all finished")
+
+    monkeypatch.setattr(common, "ProcessPoolExecutor", no_pool)
+    capsys.readouterr()
+    data = smoke("averaging", out, cache, "--jobs", "2")
+    assert all(run["reused"] for run in data["runs"]) and "iteration 1/" not in capsys.readouterr().out
+
+
+def test_labels_report_only_rebuilds_the_table_from_run_folders_and_leaves_out_a_task_cut_short(out, cache,
+                                                                                                 tmp_path, capsys):
+    import shutil
+
+    trained = smoke("labels", out, cache)
+    # The run folders as a GPU call brings them back: no checkpoints.
+    shutil.copytree(out / "labels" / "runs", tmp_path / "labels" / "runs",
+                    ignore=shutil.ignore_patterns("*.safetensors", "events.out.tfevents*"))
+    (tmp_path / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 81559 MiB\n")
+    argv = ["labels", "--tiny", "--device", "cpu", "--report-only", "--out-dir", str(tmp_path)]
+    assert experiments_main(argv) == 0
+    report = json.loads((tmp_path / "labels" / "labels.json").read_text())
+    assert report["table"]["rows"] == trained["table"]["rows"] and report["tasks_cut_short"] == {}
+    assert report["report_only"] and report["gpu"] == "NVIDIA H100 80GB HBM3, 81559 MiB"
+    # A PbRL run cut short (its last iteration missing): the task is left out, here the only one, so nothing is left.
+    progress = tmp_path / "labels" / "runs" / "cartpole_pbrl_s0" / "progress.csv"
+    lines = progress.read_text().splitlines()
+    progress.write_text("\n".join(lines[:-1]) + "\n")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        experiments_main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "no task has every run of the plan finished" in err
+    assert f"cartpole_pbrl_s0: {len(lines) - 2} of {len(lines) - 1} iterations" in err
+
+
 def test_a_run_saved_before_a_setting_existed_is_the_same_run_at_its_default():
     from saft_warp.eval.runs import _same_run
     from saft_warp.rl.config import TrainConfig, resolve
@@ -333,6 +373,12 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
         other = b["adapter"] if part == "reward_model" else b["actor_state_dict"]
         assert all(torch.equal(keys[k], other[k]) for k in keys), part
     assert again["runs"][0]["epic_after"] == first["runs"][0]["epic_after"]
+    # The result file's wall clock is the command's over both invocations, each kept in the ledger.
+    ledger = json.loads((tmp_path / "a" / "epic" / "invocations.json").read_text())["invocations"]
+    assert [e["ended"] for e in ledger] == ["finished", "finished"] and ledger[0]["argv"] == ledger[1]["argv"]
+    assert again["invocations"] == 2 and first["invocations"] == 1
+    assert again["wall_clock_total_s"] == pytest.approx(ledger[0]["wall_s"] + again["wall_clock_s"], abs=0.05)
+    assert "over 2 invocations of this command" in (tmp_path / "a" / "epic" / "epic.md").read_text()
     parallel = smoke("epic", tmp_path / "b", cache, "--iterations", "4", "--seeds", "0,1", "--jobs", "2")
     assert parallel["runs"][0]["epic_after"]["epic"] == pytest.approx(first["runs"][0]["epic_after"]["epic"],
                                                                       abs=1e-4)
@@ -363,6 +409,8 @@ def test_sigterm_to_the_experiment_alone_stops_its_worker_runs_with_a_checkpoint
         log.close()
     text = (tmp_path / "log.txt").read_text()
     assert "the same command resumes them" in text
+    [entry] = json.loads((tmp_path / "epic" / "invocations.json").read_text())["invocations"]
+    assert entry["ended"] == "stopped" and entry["wall_s"] > 0  # its time counts when the command is rerun
     for run in saft_runs:
         saved = checkpoints.resolve(run).name
         stopped_at = int(saved.removeprefix("checkpoint_").removesuffix(".safetensors"))

@@ -107,5 +107,9 @@ def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
 
 
 def provenance_markdown(prov: dict) -> str:
+    wall = f"{prov['wall_clock_s']:.1f} s"
+    if prov.get("invocations", 1) > 1:
+        wall = (f"{prov['wall_clock_total_s']:.1f} s over {prov['invocations']} invocations of this command "
+                f"(this one {wall})")
     return (f"Command: `{prov['command']}`  \nSeeds: {', '.join(map(str, prov['seeds'])) or '-'}; "
-            f"GPU: {prov['gpu']}; wall clock: {prov['wall_clock_s']:.1f} s; finished {prov['finished']}.\n")
+            f"GPU: {prov['gpu']}; wall clock: {wall}; finished {prov['finished']}.\n")

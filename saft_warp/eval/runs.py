@@ -95,12 +95,9 @@ def _same_run(saved: dict, wanted: TrainConfig) -> bool:
                                            for k, v in mine.items() if k not in _NOT_IDENTITY)
 
 
-def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> RunResult:
-    """Train (or reuse, or resume) the run ``cfg.log_dir / cfg.run_name`` through the main job's Trainer.
-
-    ``report_every``: print a progress line every K iterations (0: never)."""
-    if not cfg.run_name:
-        raise ValueError("run_training needs cfg.run_name (one folder per run)")
+def _saved_run(cfg: TrainConfig, any_device: bool) -> tuple[Path, dict | None, dict[int, Path], bool]:
+    """The run folder of ``cfg``, its saved config (None: none or unreadable), its checkpoints by iteration, and
+    whether the saved config is this run's (``any_device``: whatever device it trained on)."""
     wanted = resolve(dataclasses.replace(cfg, resume=None))
     run_dir = Path(cfg.log_dir) / cfg.run_name
     saved = None
@@ -109,8 +106,49 @@ def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> Ru
             saved = json.loads((run_dir / "config.json").read_text())
         except json.JSONDecodeError:
             saved = None
+    if saved is not None and any_device and "device" in saved:
+        saved = {**saved, "device": wanted.device}
+    return run_dir, saved, dict(checkpoints.listed(run_dir)), saved is not None and _same_run(saved, wanted)
+
+
+def _result(run_dir: Path, cfg: TrainConfig, wall_s: float, reused: bool) -> RunResult:
     ckpts = dict(checkpoints.listed(run_dir))
-    matches = saved is not None and _same_run(saved, wanted)
+    if cfg.iterations not in ckpts:
+        raise RuntimeError(f"run {run_dir} ended without checkpoint_{cfg.iterations}")
+    return RunResult(
+        run_dir=run_dir,
+        config=json.loads((run_dir / "config.json").read_text()) | {"iterations": cfg.iterations},
+        rows=read_progress(run_dir),
+        final_checkpoint=ckpts[cfg.iterations],
+        pretrained_checkpoint=ckpts.get(0),
+        wall_s=wall_s,
+        reused=reused,
+    )
+
+
+def finished_run(cfg: TrainConfig, any_device: bool = False) -> RunResult | None:
+    """The run ``cfg.log_dir / cfg.run_name`` if it is finished with these settings (it would be reused as it is),
+    else None. Cheap: it reads the folder's config.json and lists its checkpoints, it builds nothing."""
+    if not cfg.run_name:
+        raise ValueError("finished_run needs cfg.run_name (one folder per run)")
+    run_dir, _, ckpts, matches = _saved_run(cfg, any_device)
+    return _result(run_dir, cfg, 0.0, reused=True) if matches and cfg.iterations in ckpts else None
+
+
+def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "", any_device: bool = False) -> RunResult:
+    """Train (or reuse, or resume) the run ``cfg.log_dir / cfg.run_name`` through the main job's Trainer.
+
+    ``report_every``: print a progress line every K iterations (0: never). ``any_device``: a finished run trained on
+    another device counts as this one (for runs that only supply something device-free, such as the gt policy of
+    an evaluation set); a run cut short is still resumed only on its own device."""
+    if not cfg.run_name:
+        raise ValueError("run_training needs cfg.run_name (one folder per run)")
+    run_dir, saved, ckpts, matches = _saved_run(cfg, any_device=False)
+    if not matches and any_device:
+        _, _, _, elsewhere = _saved_run(cfg, any_device=True)
+        if elsewhere and cfg.iterations in ckpts:
+            print(f"  reusing {run_dir} (finished, trained on {saved['device']})", flush=True)
+            return _result(run_dir, cfg, 0.0, reused=True)
     t0 = time.perf_counter()
     reused = False
     if matches and cfg.iterations in ckpts:
@@ -123,18 +161,7 @@ def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "") -> Ru
         if run_dir.exists():
             print(f"  replacing {run_dir} (it holds a run with other settings, or no checkpoint)", flush=True)
         _train(dataclasses.replace(cfg, resume=None, overwrite=True), report_every, label)
-    ckpts = dict(checkpoints.listed(run_dir))
-    if cfg.iterations not in ckpts:
-        raise RuntimeError(f"run {run_dir} ended without checkpoint_{cfg.iterations}")
-    return RunResult(
-        run_dir=run_dir,
-        config=json.loads((run_dir / "config.json").read_text()) | {"iterations": cfg.iterations},
-        rows=read_progress(run_dir),
-        final_checkpoint=ckpts[cfg.iterations],
-        pretrained_checkpoint=ckpts.get(0),
-        wall_s=0.0 if reused else time.perf_counter() - t0,
-        reused=reused,
-    )
+    return _result(run_dir, cfg, 0.0 if reused else time.perf_counter() - t0, reused)
 
 
 def _resume_config(cfg: TrainConfig, run_dir: Path) -> TrainConfig:

@@ -164,7 +164,9 @@ def train_gt_policy(task: str, cfg: GtPolicyConfig, device: str, cache_dir: str 
                        save_interval=max(cfg.iterations, 1), quiet=quiet)
     print(f"  no --gt-policy given: a {task} policy trained on the ground truth by the main job ({cfg.iterations} "
           f"iterations) provides the policy half", flush=True)
-    return run_training(tcfg, report_every=max(1, cfg.iterations // 4), label="gt policy").final_checkpoint
+    # The policy only rolls out the set's policy half: one trained on another device (a CPU-built seed) serves.
+    return run_training(tcfg, report_every=max(1, cfg.iterations // 4), label="gt policy",
+                        any_device=True).final_checkpoint
 
 
 def cache_path(cfg: EvalSetConfig, policy_key: str) -> Path:

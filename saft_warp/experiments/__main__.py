@@ -61,6 +61,21 @@ def _check(parser, args) -> None:
         parser.error(f"--vlm-checkpoint {args.vlm_checkpoint}: no such file or folder")
 
 
+def _run_recorded(function, ctx: Context) -> None:
+    """Run the experiment, its wall clock kept in the ledger however it ends (a stop signal saves the runs and
+    ends with SystemExit; a failure is recorded only once the invocation has recorded something)."""
+    try:
+        function(ctx)
+    except (SystemExit, KeyboardInterrupt):
+        ctx.record_invocation("stopped")
+        raise
+    except BaseException:
+        if ctx.invocation_recorded:
+            ctx.record_invocation("failed")
+        raise
+    ctx.record_invocation("finished")
+
+
 def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
     parser = build_parser()
@@ -73,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         ctx = Context(args.experiment, args)
         print(f"experiment {args.experiment}: size {ctx.size_name}, device {ctx.device}, reward model {ctx.vlm}, "
               f"results in {ctx.out_dir}", flush=True)
-        function(ctx)
+        _run_recorded(function, ctx)
     except (ValueError, FileNotFoundError, CheckpointError) as err:
         if os.environ.get("SAFT_DEBUG"):
             raise

@@ -27,6 +27,7 @@ from saft_warp.vlm.openclip import cached_weights_file
 from saft_warp.experiments.common import (
     Context,
     RunSpec,
+    add_report_only_flags,
     curve,
     final,
     final_success,
@@ -209,8 +210,16 @@ def labels(ctx: Context) -> None:
             plan.append(RunSpec(t, saft_method(t), s, fields=every))
             fields = {"iterations": pbrl_iterations} if pbrl_iterations else {}
             plan.append(RunSpec(t, "pbrl", s, fields={**every, **fields}))
-    plan = ctx.branched(plan)
-    done = dict(zip((p.name for p in plan), ctx.train_all(plan)))
+    left_out: dict[str, list[str]] = {}
+    if ctx.report_only:
+        done, left_out = _finished_tasks(ctx, plan)
+        tasks = [t for t in tasks if t not in left_out]
+        if not tasks:
+            raise FileNotFoundError(f"--report-only: no task has every run of the plan finished under {ctx.runs_dir} "
+                                    f"({left_out})")
+    else:
+        plan = ctx.branched(plan)
+        done = dict(zip((p.name for p in plan), ctx.train_all(plan)))
     records, rows = [], []
     fig, axes = _grid(len(tasks), plt)
     for ax, task in zip(axes, tasks):
@@ -245,8 +254,37 @@ def labels(ctx: Context) -> None:
     fig.suptitle("Queries PbRL needs to match SAFT's EPIC distance")
     header = ["task", "SAFT final EPIC", "PbRL final EPIC", "queries to match", "seeds matched",
               "paper comparisons saved"]
-    ctx.write({"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows}}, fig,
-              results.markdown_table(header, rows), seeds)
+    payload = {"tasks": tasks, "runs": records, "table": {"header": header, "rows": rows}}
+    table = results.markdown_table(header, rows)
+    if ctx.report_only:  # the numbers are the runs'; only the table was made here
+        payload.update(report_only=True, gpu=ctx.trained_on(), tasks_cut_short=left_out,
+                       note="made with --report-only from the run folders' progress.csv; wall_clock_s is the "
+                            "report's")
+        table += f"\nMade with `--report-only` from the run folders (trained on {payload['gpu']}).\n"
+        for task, why in left_out.items():
+            table += f"Left out, runs not finished: {task} ({'; '.join(why)}).\n"
+    ctx.write(payload, fig, table, seeds)
+
+
+def _finished_tasks(ctx: Context, plan: list[RunSpec]) -> tuple[dict, dict[str, list[str]]]:
+    """--report-only: the plan's runs of every task whose runs all exist and finished ({name: run}), and for each
+    other task what is missing ({task: ["name: 4 of 30 iterations", ...]})."""
+    found = ctx.read_runs(plan)
+    done, left_out = {}, {}
+    for task in dict.fromkeys(p.task for p in plan):
+        names = [p.name for p in plan if p.task == task]
+        short = []
+        for name in names:
+            run = found.get(name)
+            if run is None:
+                short.append(f"{name}: no run folder")
+            elif len(run.rows) < int(run.config.get("iterations", 0)):
+                short.append(f"{name}: {len(run.rows)} of {run.config['iterations']} iterations")
+        if short:
+            left_out[task] = short
+        else:
+            done.update({name: found[name] for name in names})
+    return done, left_out
 
 
 def queries_to_match(pbrl_curve: dict[str, list[float]], target: float, fraction: float = 0.1,
@@ -549,17 +587,13 @@ def _flags_gt(p: argparse.ArgumentParser) -> None:
                    help="only the plan's runs at these world counts, comma-separated (default: all of them)")
     p.add_argument("--presets", type=_presets, default=None,
                    help="only the plan's runs with these PPO presets, comma-separated: tuned, paper (default: both)")
-    p.add_argument("--report-only", action="store_true",
-                   help="train nothing: the table and figure from the run folders already under OUT_DIR/gt/runs "
-                        "(their progress.csv and config.json, e.g. brought back from a GPU call cut short); a run "
-                        "cut short counts with the iterations it has, and the table says so")
-    p.add_argument("--trained-on", default=None, metavar="GPU",
-                   help="with --report-only: the hardware the runs trained on (default: OUT_DIR/gpu.txt's first "
-                        "line, as bench/issues_gpu.sh writes it)")
+    add_report_only_flags(p, "gt", "a run cut short counts with the iterations it has, and the table says so")
 
 
 def _flags_labels(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pbrl-iterations", type=int, default=None, help="PbRL run length (default: as SAFT's)")
+    add_report_only_flags(p, "labels", "a task with a run cut short or missing is left out, and the table says "
+                                       "which and why")
 
 
 def _flags_strength(p: argparse.ArgumentParser) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 
 from saft_warp import devices, envs
 from saft_warp.eval import results, runs, sets
-from saft_warp.files import StateFileError, read_header
+from saft_warp.files import StateFileError, atomic_write_json, read_header
 from saft_warp.rl import evalset, trainer
 from saft_warp.rl.config import TrainConfig, resolve
 from saft_warp.rl.models import default_vlm, saft_budget
@@ -98,6 +98,17 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="--method gt checkpoint for a task's EPIC set (repeatable; default: train a short one)")
 
 
+def add_report_only_flags(p: argparse.ArgumentParser, name: str, cut_short: str) -> None:
+    """--report-only and --trained-on, for an experiment that can build its table from run folders as they are."""
+    p.add_argument("--report-only", action="store_true",
+                   help=f"train nothing: the table and figure from the run folders already under OUT_DIR/{name}/runs "
+                        f"(their progress.csv and config.json, e.g. brought back from a GPU call cut short); "
+                        f"{cut_short}")
+    p.add_argument("--trained-on", default=None, metavar="GPU",
+                   help="with --report-only: the hardware the runs trained on (default: OUT_DIR/gpu.txt's first "
+                        "line, as bench/issues_gpu.sh writes it)")
+
+
 @dataclass
 class RunSpec:
     """One training run of an experiment."""
@@ -116,6 +127,10 @@ class RunSpec:
     @property
     def name(self) -> str:
         return "_".join(p for p in (self.task, self.method, self.tag, f"s{self.seed}") if p)
+
+
+def _local_time(seconds: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(seconds))
 
 
 class RunNotStarted(RuntimeError):
@@ -201,6 +216,9 @@ class Context:
         self._done = 0
         self._planned = 0
         self._train_s = 0.0
+        self._invocation = {"argv": list(getattr(args, "argv", [])), "started": _local_time(self.started),
+                            "wall_s": 0.0, "ended": "running (or killed)"}
+        self._ledger_index: int | None = None
 
     # -- sizes -----------------------------------------------------------------------------------------------
     def size(self, task: str) -> runs.RunSize:
@@ -244,6 +262,7 @@ class Context:
         self._planned += len([s for s in specs if s.name not in self.results])
         todo = list(dict.fromkeys(s.name for s in specs if s.name not in self.results))
         by_name = {s.name: s for s in specs}
+        todo = self._take_finished(todo, by_name)
         if self.args.jobs > 1 and len(todo) > 1:
             threads = max(1, default_threads() // self.args.jobs)
             spawn = mp.get_context("spawn")
@@ -270,6 +289,41 @@ class Context:
                 self._announce(spec, cfg)
                 self._finished(spec, runs.run_training(cfg, report_every=max(1, cfg.iterations // 5), label=name))
         return [self.results[s.name] for s in specs]
+
+    def _take_finished(self, todo: list[str], by_name: dict[str, RunSpec]) -> list[str]:
+        """Runs already finished with their settings are taken as they are, here (a rerun starts no worker
+        process for them: a worker's imports alone take seconds); returns the names still to train."""
+        left = []
+        for name in todo:
+            cfg = self.config(by_name[name])
+            result = runs.finished_run(cfg)
+            if result is None:
+                left.append(name)
+                continue
+            self._announce(by_name[name], cfg)
+            print(f"  reusing {result.run_dir} (finished)", flush=True)
+            self._finished(by_name[name], result)
+        return left
+
+    # -- tables from run folders as they are (--report-only) -----------------------------------------------------
+    @property
+    def report_only(self) -> bool:
+        """--report-only: train nothing, read the run folders that exist."""
+        return bool(getattr(self.args, "report_only", False))
+
+    def trained_on(self) -> str:
+        """The hardware the run folders of a --report-only table trained on (--trained-on, else OUT_DIR/gpu.txt)."""
+        if getattr(self.args, "trained_on", None):
+            return self.args.trained_on
+        note = Path(self.args.out_dir) / "gpu.txt"
+        if note.exists() and note.read_text().strip():
+            return note.read_text().strip().splitlines()[0]
+        return "unknown (no --trained-on and no gpu.txt)"
+
+    def read_runs(self, specs: list[RunSpec]) -> dict[str, runs.RunResult]:
+        """The plan's run folders that have a progress.csv, read as they are (no checkpoint needed)."""
+        return {s.name: runs.read_run(self.runs_dir / s.name) for s in specs
+                if (self.runs_dir / s.name / "progress.csv").exists()}
 
     def train(self, spec: RunSpec) -> runs.RunResult:
         return self.train_all([spec])[0]
@@ -338,6 +392,40 @@ class Context:
         print(f"  {spec.name}: {'reused' if result.reused else f'{result.wall_s:.1f} s'}; "
               f"{elapsed / 60:.1f} min elapsed{eta}", flush=True)
         self.results[spec.name] = result
+        if not result.reused:
+            self.record_invocation()
+
+    # -- wall clock over invocations -----------------------------------------------------------------------------
+    @property
+    def ledger_path(self) -> Path:
+        """OUT_DIR/NAME/invocations.json: every invocation's wall clock, so that an experiment finished over several
+        calls (a machine's time limit, a lost machine) reports the time it took in all."""
+        return self.out_dir / "invocations.json"
+
+    @property
+    def invocation_recorded(self) -> bool:
+        """Whether this invocation has written its entry into the ledger."""
+        return self._ledger_index is not None
+
+    def record_invocation(self, ended: str | None = None) -> list[dict]:
+        """Write this invocation's wall clock so far into the ledger (``ended``: finished, stopped or failed);
+        returns the ledger's invocations of this command, this one included. A killed invocation keeps the wall
+        clock of its last record (the end of its last finished run)."""
+        self._invocation["wall_s"] = round(time.time() - self.started, 3)
+        if ended is not None:
+            self._invocation["ended"] = ended
+        try:
+            ledger = json.loads(self.ledger_path.read_text())["invocations"]
+        except (OSError, ValueError, KeyError, TypeError):
+            ledger = []
+        if self._ledger_index is None or self._ledger_index >= len(ledger):
+            self._ledger_index = len(ledger)
+            ledger.append(self._invocation)
+        else:
+            ledger[self._ledger_index] = self._invocation
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.ledger_path, {"experiment": self.name, "invocations": ledger})
+        return [e for e in ledger if e.get("argv") == self._invocation["argv"]]
 
     # -- EPIC --------------------------------------------------------------------------------------------------
     @property
@@ -427,6 +515,9 @@ class Context:
     def write(self, payload: dict, figure: Any, table: str, seeds: list[int]) -> dict[str, Path]:
         """NAME.json (every number + provenance), NAME.png, NAME.md (table + provenance), all atomic."""
         prov = results.provenance(self.device, seeds, self.started, self.args.prog, self.args.argv)
+        mine = self.record_invocation()
+        prov["wall_clock_total_s"] = round(sum(float(e.get("wall_s", 0.0)) for e in mine), 3)
+        prov["invocations"] = len(mine)
         if "gpu" in payload:  # runs made elsewhere (gt --report-only): their hardware, not this machine's
             payload = {**payload, "reported_on": prov["gpu"]}
             prov["gpu"] = payload["gpu"]

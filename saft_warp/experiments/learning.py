@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from saft_warp import envs
@@ -154,7 +153,7 @@ def gt(ctx: Context) -> None:
                          f"the {size} plan has these world counts and presets "
                          f"({ {t: [n for n, _ in PLANS[size].get(t) or PLANS['quick'][t]] for t in tasks} }; the paper "
                          "preset runs at each task's first count)")
-    report_only = getattr(ctx.args, "report_only", False)
+    report_only = ctx.report_only
     if report_only:
         plan = [(spec, cell) for spec, cell in plan if (ctx.runs_dir / spec.name / "progress.csv").exists()]
         if not plan:
@@ -180,21 +179,12 @@ def gt(ctx: Context) -> None:
     payload = {"tasks": tasks, "size": size, "runs": records, "cells": list(summaries),
                "table": {"header": header, "rows": list(rows)}}
     if report_only:  # the numbers are the runs'; only the table was made here
-        payload.update(report_only=True, gpu=_trained_on(ctx),
+        payload.update(report_only=True, gpu=ctx.trained_on(),
                        note="made with --report-only from the run folders' progress.csv; wall_clock_s is the "
                             "report's, the runs' own wall-clock is in the time-to-target column")
         table += ("\nMade with `--report-only` from the run folders (trained on "
                   f"{payload['gpu']}); a run cut short counts with the iterations it has.\n")
     ctx.write(payload, _figure(cells), table, seeds)
-
-
-def _trained_on(ctx: Context) -> str:
-    if ctx.args.trained_on:
-        return ctx.args.trained_on
-    note = Path(ctx.args.out_dir) / "gpu.txt"
-    if note.exists() and note.read_text().strip():
-        return note.read_text().strip().splitlines()[0]
-    return "unknown (no --trained-on and no gpu.txt)"
 
 
 #: Adapter learning rates the sweep tries, and the seeds it runs on: not the reported ones (0-4).
