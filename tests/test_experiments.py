@@ -149,8 +149,32 @@ def test_finished_runs_are_reused(out, cache, capsys):
     smoke("averaging", out, cache)
     text = capsys.readouterr().out
     reused = [line for line in text.splitlines() if "reusing" in line and "/averaging/runs/" in line]
-    assert len(reused) == 4  # the operating point, then base, averaging and saft-cal from it
+    assert len(reused) == 3  # base, averaging and saft-cal, from the operating point
+    assert len([line for line in text.splitlines() if "reusing" in line and "/operating_points/runs/" in line]) == 1
     assert "pretraining updates, then" in text and "replacing" not in text and "iteration 1/" not in text
+
+
+def test_experiments_writing_to_one_folder_share_their_operating_points(tmp_path, cache, capsys):
+    epic = smoke("epic", tmp_path, cache)
+    capsys.readouterr()
+    labels = smoke("labels", tmp_path, cache)
+    text = capsys.readouterr().out
+    points = {run["fields"]["operating_point"] for run in epic["runs"]}
+    assert points == {run["fields"]["operating_point"] for run in labels["runs"]}
+    [point] = points
+    assert Path(point).parent == tmp_path / "operating_points" / "runs"
+    assert f"reusing {point} (finished)" in text and "replacing" not in text
+
+
+def test_a_points_folder_is_named_by_its_settings_wherever_it_lies_and_however_long_it_runs():
+    from saft_warp.eval.runs import settings_digest
+    from saft_warp.rl.config import TrainConfig
+
+    cfg = TrainConfig(task="cartpole", method="base", vlm="tiny-random", device="cpu", iterations=0)
+    moved = dataclasses.replace(cfg, log_dir="/elsewhere", run_name="x", iterations=5, quiet=False)
+    assert settings_digest(moved) == settings_digest(cfg)
+    assert settings_digest(dataclasses.replace(cfg, pretrain_until_epic=0.5)) != settings_digest(cfg)
+    assert settings_digest(dataclasses.replace(cfg, seed=1)) != settings_digest(cfg)
 
 
 def test_a_rerun_takes_finished_runs_without_starting_worker_processes(out, cache, monkeypatch, capsys):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -82,17 +83,26 @@ class ReportingTrainer(Trainer):
         return row
 
 
+def _identity(key: str, value: Any) -> Any:
+    # A run's EPIC set file counts by its name, which says what it holds, not by the folder it lies in.
+    return Path(value).name if key in _BY_FILE_NAME and value is not None else value
+
+
 def _same_run(saved: dict, wanted: TrainConfig) -> bool:
     # A setting missing from a saved config is one added since, whose default is the behaviour before it (each new
-    # setting must keep that true). A run's EPIC set file counts by its name, which says what it holds.
+    # setting must keep that true).
     mine = dataclasses.asdict(wanted)
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-
-    def identity(key: str, value: Any) -> Any:
-        return Path(value).name if key in _BY_FILE_NAME and value is not None else value
-
-    return set(saved) <= set(mine) and all(identity(k, saved.get(k, defaults[k])) == identity(k, v)
+    return set(saved) <= set(mine) and all(_identity(k, saved.get(k, defaults[k])) == _identity(k, v)
                                            for k, v in mine.items() if k not in _NOT_IDENTITY)
+
+
+def settings_digest(cfg: TrainConfig) -> str:
+    """12 hex digits of a run's settings as :func:`_same_run` compares them: equal for two requests of the same run
+    (wherever its folder lies, however long it is asked to run), different otherwise."""
+    wanted = dataclasses.asdict(resolve(dataclasses.replace(cfg, resume=None)))
+    key = {k: _identity(k, v) for k, v in wanted.items() if k not in _NOT_IDENTITY}
+    return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _saved_run(cfg: TrainConfig, any_device: bool) -> tuple[Path, dict | None, dict[int, Path], bool]:

@@ -123,6 +123,9 @@ class RunSpec:
     vlm: str | None = None
     """Backbone for this run (default: the experiment's --vlm)."""
     vlm_checkpoint: str | None = None
+    shared: bool = False
+    """An operating point: trained once under OUT_DIR/operating_points/runs/ in a folder named by its settings,
+    and reused by every experiment that writes to OUT_DIR and asks for the same point."""
 
     @property
     def name(self) -> str:
@@ -202,6 +205,7 @@ class Context:
         self.device = devices.resolve(args.device)
         self.out_dir = Path(args.out_dir) / name
         self.runs_dir = self.out_dir / "runs"
+        self.points_dir = Path(args.out_dir) / "operating_points" / "runs"
         self.cache_dir = Path(args.cache_dir) if args.cache_dir else Path(args.out_dir) / "eval" / "cache"
         self.vlm = args.vlm or ("tiny-random" if args.tiny else "auto")
         self.started = time.time()
@@ -343,12 +347,15 @@ class Context:
             budget = saft_budget(cfg.vlm, spec.task)
             cfg = dataclasses.replace(cfg, iterations=budget or cfg.iterations)
             cfg.save_interval = max(1, cfg.iterations // 4)
+        if spec.shared:  # its folder's name says its settings: another point's folder is never replaced
+            cfg = dataclasses.replace(cfg, log_dir=str(self.points_dir),
+                                      run_name=f"{spec.name}_{runs.settings_digest(cfg)}")
         return cfg
 
     def operating_point(self, task: str, seed: int, **fields: Any) -> RunSpec:
         """The run whose pretraining every reward-model method of (task, seed) branches from: the base model
         pretrained to the task's operating point, no PPO iteration (its checkpoint_0 holds the adapters)."""
-        return RunSpec(task, "base", seed, tag="point", fields={"iterations": 0, **fields})
+        return RunSpec(task, "base", seed, tag="point", fields={"iterations": 0, **fields}, shared=True)
 
     def branched(self, specs: list[RunSpec]) -> list[RunSpec]:
         """``specs`` with every reward-model run that sets no pretraining of its own starting from its (task,
