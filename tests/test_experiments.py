@@ -166,15 +166,27 @@ def test_experiments_writing_to_one_folder_share_their_operating_points(tmp_path
     assert f"reusing {point} (finished)" in text and "replacing" not in text
 
 
-def test_a_points_folder_is_named_by_its_settings_wherever_it_lies_and_however_long_it_runs():
+def test_a_points_folder_is_named_by_its_settings_wherever_it_lies():
     from saft_warp.eval.runs import settings_digest
     from saft_warp.rl.config import TrainConfig
 
-    cfg = TrainConfig(task="cartpole", method="base", vlm="tiny-random", device="cpu", iterations=0)
-    moved = dataclasses.replace(cfg, log_dir="/elsewhere", run_name="x", iterations=5, quiet=False)
+    cfg = TrainConfig(task="cartpole", method="base", vlm="tiny-random", device="cpu", iterations=0,
+                      epic_set="/a/cache/run_sets/cartpole_n8_s0_0123abcd.safetensors")
+    moved = dataclasses.replace(cfg, log_dir="/elsewhere", run_name="x", quiet=False,
+                                epic_set="/b/cache/run_sets/cartpole_n8_s0_0123abcd.safetensors")
     assert settings_digest(moved) == settings_digest(cfg)
     assert settings_digest(dataclasses.replace(cfg, pretrain_until_epic=0.5)) != settings_digest(cfg)
     assert settings_digest(dataclasses.replace(cfg, seed=1)) != settings_digest(cfg)
+
+
+def test_operating_points_of_two_backbones_have_two_names(tmp_path):
+    from saft_warp.experiments.__main__ import build_parser
+    from saft_warp.experiments.common import Context
+
+    ctx = Context("epic", build_parser().parse_args(["epic", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path)]))
+    assert ctx.operating_point("cartpole", 0).name == "cartpole_base_point_s0"
+    other = ctx.operating_point("cartpole", 0, "hf-hub:org/model")
+    assert other.name == "cartpole_base_point-hf-hub-org-model_s0" and other.vlm == "hf-hub:org/model"
 
 
 def test_a_rerun_takes_finished_runs_without_starting_worker_processes(out, cache, monkeypatch, capsys):
@@ -191,30 +203,55 @@ def test_a_rerun_takes_finished_runs_without_starting_worker_processes(out, cach
     assert all(run["reused"] for run in data["runs"]) and "iteration 1/" not in capsys.readouterr().out
 
 
-def test_labels_report_only_rebuilds_the_table_from_run_folders_and_leaves_out_a_task_cut_short(out, cache,
-                                                                                                 tmp_path, capsys):
+def test_labels_report_only_rebuilds_the_table_from_run_folders_and_leaves_out_a_task_cut_short(cache, tmp_path,
+                                                                                                 capsys):
     import shutil
 
-    trained = smoke("labels", out, cache)
+    tasks = ["--tasks", "cartpole,mountaincar"]
+    trained = smoke("labels", tmp_path / "trained", cache, *tasks)
     # The run folders as a GPU call brings them back: no checkpoints.
-    shutil.copytree(out / "labels" / "runs", tmp_path / "labels" / "runs",
+    report_dir = tmp_path / "report"
+    shutil.copytree(tmp_path / "trained" / "labels" / "runs", report_dir / "labels" / "runs",
                     ignore=shutil.ignore_patterns("*.safetensors", "events.out.tfevents*"))
-    (tmp_path / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 81559 MiB\n")
-    argv = ["labels", "--tiny", "--device", "cpu", "--report-only", "--out-dir", str(tmp_path)]
+    (report_dir / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 81559 MiB\n")
+    argv = ["labels", "--tiny", "--device", "cpu", "--report-only", "--out-dir", str(report_dir), *tasks]
     assert experiments_main(argv) == 0
-    report = json.loads((tmp_path / "labels" / "labels.json").read_text())
+    report = json.loads((report_dir / "labels" / "labels.json").read_text())
     assert report["table"]["rows"] == trained["table"]["rows"] and report["tasks_cut_short"] == {}
     assert report["report_only"] and report["gpu"] == "NVIDIA H100 80GB HBM3, 81559 MiB"
-    # A PbRL run cut short (its last iteration missing): the task is left out, here the only one, so nothing is left.
-    progress = tmp_path / "labels" / "runs" / "cartpole_pbrl_s0" / "progress.csv"
+    # A MountainCar PbRL run cut short (its last iteration missing): that task is left out, by name; CartPole stays.
+    progress = report_dir / "labels" / "runs" / "mountaincar_pbrl_s0" / "progress.csv"
     lines = progress.read_text().splitlines()
     progress.write_text("\n".join(lines[:-1]) + "\n")
+    assert experiments_main(argv) == 0
+    partial = json.loads((report_dir / "labels" / "labels.json").read_text())
+    assert partial["table"]["rows"] == trained["table"]["rows"][:1] and partial["tasks"] == ["cartpole"]
+    assert partial["tasks_cut_short"] == {"mountaincar": [f"mountaincar_pbrl_s0: {len(lines) - 2} of {len(lines) - 1} "
+                                                          "iterations"]}
+    assert "Left out, runs not finished: mountaincar" in (report_dir / "labels" / "labels.md").read_text()
+    # A CartPole run without its config.json: now no task is whole, a clear error naming both.
+    (report_dir / "labels" / "runs" / "cartpole_saft-cal_s0" / "config.json").unlink()
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_info:
         experiments_main(argv)
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "no task has every run of the plan finished" in err
-    assert f"cartpole_pbrl_s0: {len(lines) - 2} of {len(lines) - 1} iterations" in err
+    assert "cartpole_saft-cal_s0: no readable config.json" in err and "mountaincar_pbrl_s0" in err
+
+
+def test_the_ledger_sums_a_results_unfinished_invocations_whatever_jobs_or_gt_policies_they_had():
+    from saft_warp.experiments.common import _command_key, _this_result
+
+    base = ["epic", "--quick", "--tasks", "cartpole"]
+    assert _command_key([*base, "--jobs", "12", "--gt-policy", "cartpole=/a", "--gt-policy=mountaincar=/b"]) == base
+    key, other = _command_key(base), _command_key([*base, "--seeds", "0"])
+    ledger = [{"id": "a", "command": key, "ended": "finished"}, {"id": "b", "command": key, "ended": "stopped"},
+              {"id": "x", "command": other, "ended": "stopped"}, {"id": "c", "command": key, "ended": "running"},
+              {"id": "d", "command": key, "ended": "finished"}]
+    # d's result took b, c and d: a had finished before them, x is another command.
+    assert [e["id"] for e in _this_result(ledger, "d")] == ["b", "c", "d"]
+    assert [e["id"] for e in _this_result(ledger, "a")] == ["a"]
+    assert [e["id"] for e in _this_result(ledger, "x")] == ["x"]
 
 
 def test_a_run_saved_before_a_setting_existed_is_the_same_run_at_its_default():
@@ -387,6 +424,10 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
 
     finished = checkpoints.load(run_dir / "checkpoint_4.safetensors").state
     (run_dir / "checkpoint_4.safetensors").unlink()  # a machine lost after iteration 3
+    ledger_path = tmp_path / "a" / "epic" / "invocations.json"
+    ledger = json.loads(ledger_path.read_text())
+    ledger["invocations"][0]["ended"] = "running (or killed)"  # what a SIGKILL leaves: the entry as last recorded
+    ledger_path.write_text(json.dumps(ledger))
     capsys.readouterr()
     again = smoke("epic", tmp_path / "a", cache, "--iterations", "4")
     assert "resuming" in capsys.readouterr().out
@@ -398,11 +439,14 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
         assert all(torch.equal(keys[k], other[k]) for k in keys), part
     assert again["runs"][0]["epic_after"] == first["runs"][0]["epic_after"]
     # The result file's wall clock is the command's over both invocations, each kept in the ledger.
-    ledger = json.loads((tmp_path / "a" / "epic" / "invocations.json").read_text())["invocations"]
-    assert [e["ended"] for e in ledger] == ["finished", "finished"] and ledger[0]["argv"] == ledger[1]["argv"]
+    ledger = json.loads(ledger_path.read_text())["invocations"]
+    assert [e["ended"] for e in ledger] == ["running (or killed)", "finished"] and ledger[0]["argv"] == ledger[1]["argv"]
     assert again["invocations"] == 2 and first["invocations"] == 1
     assert again["wall_clock_total_s"] == pytest.approx(ledger[0]["wall_s"] + again["wall_clock_s"], abs=0.05)
     assert "over 2 invocations of this command" in (tmp_path / "a" / "epic" / "epic.md").read_text()
+    # A rerun of the finished result (everything reused) reports its own time only.
+    rerun = smoke("epic", tmp_path / "a", cache, "--iterations", "4")
+    assert rerun["invocations"] == 1 and rerun["wall_clock_total_s"] == pytest.approx(rerun["wall_clock_s"], abs=0.05)
     parallel = smoke("epic", tmp_path / "b", cache, "--iterations", "4", "--seeds", "0,1", "--jobs", "2")
     assert parallel["runs"][0]["epic_after"]["epic"] == pytest.approx(first["runs"][0]["epic_after"]["epic"],
                                                                       abs=1e-4)

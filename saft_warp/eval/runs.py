@@ -31,7 +31,9 @@ from saft_warp.settings import setting
 # Fields that may differ between a saved run and a request for the same run: the length (a longer request
 # resumes the run), how it was resumed, the progress bar, and where the folder is (it may have been moved).
 _NOT_IDENTITY = ("iterations", "resume", "quiet", "log_dir", "run_name", "overwrite", "threads", "keep_checkpoints")
-_BY_FILE_NAME = ("epic_set",)
+# Fields that name a file or folder: they count by its name, which says what it holds (an EPIC set's name carries
+# a digest of how it was drawn, an operating point's of its settings), not by where it lies.
+_BY_FILE_NAME = ("epic_set", "operating_point")
 
 
 @dataclass
@@ -84,7 +86,6 @@ class ReportingTrainer(Trainer):
 
 
 def _identity(key: str, value: Any) -> Any:
-    # A run's EPIC set file counts by its name, which says what it holds, not by the folder it lies in.
     return Path(value).name if key in _BY_FILE_NAME and value is not None else value
 
 
@@ -99,9 +100,11 @@ def _same_run(saved: dict, wanted: TrainConfig) -> bool:
 
 def settings_digest(cfg: TrainConfig) -> str:
     """12 hex digits of a run's settings as :func:`_same_run` compares them: equal for two requests of the same run
-    (wherever its folder lies, however long it is asked to run), different otherwise."""
+    wherever its folder lies, different otherwise. A setting at its default is left out, so that a setting added
+    later (at a default that keeps the old behaviour) leaves the digests of earlier runs as they were."""
     wanted = dataclasses.asdict(resolve(dataclasses.replace(cfg, resume=None)))
-    key = {k: _identity(k, v) for k, v in wanted.items() if k not in _NOT_IDENTITY}
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    key = {k: _identity(k, v) for k, v in wanted.items() if k not in _NOT_IDENTITY and v != defaults[k]}
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
@@ -150,7 +153,7 @@ def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "", any_d
 
     ``report_every``: print a progress line every K iterations (0: never). ``any_device``: a finished run trained on
     another device counts as this one (for runs that only supply something device-free, such as the gt policy of
-    an evaluation set); a run cut short is still resumed only on its own device."""
+    an evaluation set); a run cut short is resumed only on its own device (on another it is trained again)."""
     if not cfg.run_name:
         raise ValueError("run_training needs cfg.run_name (one folder per run)")
     run_dir, saved, ckpts, matches = _saved_run(cfg, any_device=False)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import warp as wp
@@ -61,9 +63,17 @@ def _check(parser, args) -> None:
         parser.error(f"--vlm-checkpoint {args.vlm_checkpoint}: no such file or folder")
 
 
+def _stop(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def _run_recorded(function, ctx: Context) -> None:
-    """Run the experiment, its wall clock kept in the ledger however it ends (a stop signal saves the runs and
-    ends with SystemExit; a failure is recorded only once the invocation has recorded something)."""
+    """Run the experiment, its wall clock kept in the ledger however it ends but by SIGKILL. While runs train, their
+    own handlers take SIGINT and SIGTERM (save, then stop with SystemExit); outside them (EPIC sets, scoring,
+    result files) SIGTERM ends the experiment through SystemExit here. A failure is recorded only once the
+    invocation has recorded something."""
+    main_thread = threading.current_thread() is threading.main_thread()  # handlers can be set there only
+    previous = signal.signal(signal.SIGTERM, _stop) if main_thread else None
     try:
         function(ctx)
     except (SystemExit, KeyboardInterrupt):
@@ -73,6 +83,9 @@ def _run_recorded(function, ctx: Context) -> None:
         if ctx.invocation_recorded:
             ctx.record_invocation("failed")
         raise
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     ctx.record_invocation("finished")
 
 

@@ -19,7 +19,7 @@ import open_clip
 
 from saft_warp import envs
 from saft_warp.envs.task import PPO_PRESETS
-from saft_warp.eval import floor, results
+from saft_warp.eval import floor, results, runs
 from saft_warp.experiments import learning
 from saft_warp.saft.methods import METHODS
 from saft_warp.vlm import ALIASES, BACKBONES, DEFAULT_PRETRAINED
@@ -267,23 +267,37 @@ def labels(ctx: Context) -> None:
 
 
 def _finished_tasks(ctx: Context, plan: list[RunSpec]) -> tuple[dict, dict[str, list[str]]]:
-    """--report-only: the plan's runs of every task whose runs all exist and finished ({name: run}), and for each
-    other task what is missing ({task: ["name: 4 of 30 iterations", ...]})."""
-    found = ctx.read_runs(plan)
+    """--report-only: the plan's runs of every task whose run folders all exist, finished, and branch per seed from
+    one operating point ({name: run}), and for each other task why not ({task: ["name: 4 of 30 iterations", ...]}).
+    The folders are read as they are: their own config.json says how long each run was to be."""
     done, left_out = {}, {}
     for task in dict.fromkeys(p.task for p in plan):
-        names = [p.name for p in plan if p.task == task]
-        short = []
-        for name in names:
-            run = found.get(name)
-            if run is None:
-                short.append(f"{name}: no run folder")
-            elif len(run.rows) < int(run.config.get("iterations", 0)):
-                short.append(f"{name}: {len(run.rows)} of {run.config['iterations']} iterations")
-        if short:
-            left_out[task] = short
+        found, why = {}, []
+        for spec in (p for p in plan if p.task == task):
+            folder = ctx.runs_dir / spec.name
+            if not (folder / "progress.csv").is_file():
+                why.append(f"{spec.name}: no run folder")
+                continue
+            try:
+                run = runs.read_run(folder)
+            except (OSError, ValueError):
+                why.append(f"{spec.name}: no readable config.json")
+                continue
+            wanted = run.config.get("iterations")
+            if not isinstance(wanted, int):
+                why.append(f"{spec.name}: config.json has no iteration count")
+            elif len(run.rows) < wanted:
+                why.append(f"{spec.name}: {len(run.rows)} of {wanted} iterations")
+            else:
+                found[spec.name] = (spec.seed, run)
+        for seed in dict.fromkeys(seed for seed, _ in found.values()):
+            points = {Path(r.config.get("operating_point") or "-").name for s, r in found.values() if s == seed}
+            if len(points) > 1:
+                why.append(f"seed {seed}: SAFT and PbRL branch from different operating points ({sorted(points)})")
+        if why:
+            left_out[task] = why
         else:
-            done.update({name: found[name] for name in names})
+            done.update({name: run for name, (_, run) in found.items()})
     return done, left_out
 
 

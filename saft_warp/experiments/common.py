@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
@@ -14,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,6 +138,36 @@ def _local_time(seconds: float) -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(seconds))
 
 
+#: Flags that say how a command runs, not what it computes: a call that adds --gt-policy for a gt run it found, or
+#: another --jobs, continues the same result.
+_HOW_FLAGS = ("--jobs", "--gt-policy")
+
+
+def _command_key(argv: list[str]) -> list[str]:
+    """``argv`` without the flags of ``_HOW_FLAGS`` (and their values)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in _HOW_FLAGS:
+            skip = True
+        elif not arg.startswith(tuple(f + "=" for f in _HOW_FLAGS)):
+            out.append(arg)
+    return out
+
+
+def _this_result(ledger: list[dict], invocation_id: str) -> list[dict]:
+    """The invocation ``invocation_id`` and, before it, those of the same command back to the last that finished."""
+    mine = next(e for e in ledger if e.get("id") == invocation_id)
+    same = [e for e in ledger if e.get("command") == mine["command"]]
+    chain = [mine]
+    for entry in reversed(same[:same.index(mine)]):
+        if entry.get("ended") == "finished":
+            break
+        chain.insert(0, entry)
+    return chain
+
+
 class RunNotStarted(RuntimeError):
     """A queued run of a pool that a stop signal kept from starting."""
 
@@ -220,9 +252,10 @@ class Context:
         self._done = 0
         self._planned = 0
         self._train_s = 0.0
-        self._invocation = {"argv": list(getattr(args, "argv", [])), "started": _local_time(self.started),
-                            "wall_s": 0.0, "ended": "running (or killed)"}
-        self._ledger_index: int | None = None
+        argv = list(getattr(args, "argv", []))
+        self._invocation = {"id": uuid.uuid4().hex[:12], "argv": argv, "command": _command_key(argv),
+                            "started": _local_time(self.started), "wall_s": 0.0, "ended": "running (or killed)"}
+        self._ledger_written = False
 
     # -- sizes -----------------------------------------------------------------------------------------------
     def size(self, task: str) -> runs.RunSize:
@@ -324,11 +357,6 @@ class Context:
             return note.read_text().strip().splitlines()[0]
         return "unknown (no --trained-on and no gpu.txt)"
 
-    def read_runs(self, specs: list[RunSpec]) -> dict[str, runs.RunResult]:
-        """The plan's run folders that have a progress.csv, read as they are (no checkpoint needed)."""
-        return {s.name: runs.read_run(self.runs_dir / s.name) for s in specs
-                if (self.runs_dir / s.name / "progress.csv").exists()}
-
     def train(self, spec: RunSpec) -> runs.RunResult:
         return self.train_all([spec])[0]
 
@@ -352,10 +380,14 @@ class Context:
                                       run_name=f"{spec.name}_{runs.settings_digest(cfg)}")
         return cfg
 
-    def operating_point(self, task: str, seed: int, **fields: Any) -> RunSpec:
+    def operating_point(self, task: str, seed: int, vlm: str | None = None, vlm_checkpoint: str | None = None,
+                        **fields: Any) -> RunSpec:
         """The run whose pretraining every reward-model method of (task, seed) branches from: the base model
-        pretrained to the task's operating point, no PPO iteration (its checkpoint_0 holds the adapters)."""
-        return RunSpec(task, "base", seed, tag="point", fields={"iterations": 0, **fields}, shared=True)
+        pretrained to the task's operating point, no PPO iteration (its checkpoint_0 holds the adapters). A backbone
+        other than the experiment's is part of its name (one result per name)."""
+        tag = "point" if vlm is None else "point-" + vlm.replace("/", "-").replace(":", "-")
+        return RunSpec(task, "base", seed, tag=tag, fields={"iterations": 0, **fields}, vlm=vlm,
+                       vlm_checkpoint=vlm_checkpoint, shared=True)
 
     def branched(self, specs: list[RunSpec]) -> list[RunSpec]:
         """``specs`` with every reward-model run that sets no pretraining of its own starting from its (task,
@@ -363,12 +395,12 @@ class Context:
         points = {}
         for spec in specs:
             if method(spec.method).uses_vlm and "pretrain_updates" not in spec.fields:
-                key = (spec.task, spec.seed, spec.vlm)
-                points.setdefault(key, dataclasses.replace(self.operating_point(spec.task, spec.seed), vlm=spec.vlm))
+                key = (spec.task, spec.seed, spec.vlm, spec.vlm_checkpoint)
+                points.setdefault(key, self.operating_point(spec.task, spec.seed, spec.vlm, spec.vlm_checkpoint))
         done = dict(zip(points, self.train_all(list(points.values()))))
         out = []
         for spec in specs:
-            key = (spec.task, spec.seed, spec.vlm)
+            key = (spec.task, spec.seed, spec.vlm, spec.vlm_checkpoint)
             if key in done and method(spec.method).uses_vlm and "pretrain_updates" not in spec.fields:
                 spec = dataclasses.replace(spec, fields={**spec.fields, "operating_point": str(done[key].run_dir)})
             out.append(spec)
@@ -412,27 +444,33 @@ class Context:
     @property
     def invocation_recorded(self) -> bool:
         """Whether this invocation has written its entry into the ledger."""
-        return self._ledger_index is not None
+        return self._ledger_written
 
     def record_invocation(self, ended: str | None = None) -> list[dict]:
-        """Write this invocation's wall clock so far into the ledger (``ended``: finished, stopped or failed);
-        returns the ledger's invocations of this command, this one included. A killed invocation keeps the wall
-        clock of its last record (the end of its last finished run)."""
+        """Write this invocation's wall clock so far into the ledger (``ended``: finished, stopped or failed) and
+        return the invocations this result took: this one and those of the same command directly before it that
+        did not finish (a killed one keeps the wall clock of its last record, the end of its last trained run)."""
         self._invocation["wall_s"] = round(time.time() - self.started, 3)
         if ended is not None:
             self._invocation["ended"] = ended
-        try:
-            ledger = json.loads(self.ledger_path.read_text())["invocations"]
-        except (OSError, ValueError, KeyError, TypeError):
-            ledger = []
-        if self._ledger_index is None or self._ledger_index >= len(ledger):
-            self._ledger_index = len(ledger)
-            ledger.append(self._invocation)
-        else:
-            ledger[self._ledger_index] = self._invocation
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.ledger_path, {"experiment": self.name, "invocations": ledger})
-        return [e for e in ledger if e.get("argv") == self._invocation["argv"]]
+        with open(self.ledger_path.with_name("invocations.json.lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # two invocations writing to one folder keep both entries
+            try:
+                ledger = json.loads(self.ledger_path.read_text())["invocations"]
+                if not isinstance(ledger, list):
+                    raise TypeError
+            except (OSError, ValueError, KeyError, TypeError):
+                ledger = []
+            ledger = [e for e in ledger if isinstance(e, dict)]
+            ids = [e.get("id") for e in ledger]
+            if self._invocation["id"] in ids:
+                ledger[ids.index(self._invocation["id"])] = self._invocation
+            else:
+                ledger.append(self._invocation)
+            atomic_write_json(self.ledger_path, {"experiment": self.name, "invocations": ledger})
+        self._ledger_written = True
+        return _this_result(ledger, self._invocation["id"])
 
     # -- EPIC --------------------------------------------------------------------------------------------------
     @property
