@@ -23,7 +23,8 @@ import torch
 from saft_warp import envs
 from saft_warp.experiments import learning
 from saft_warp.experiments.__main__ import main as experiments_main
-from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES, queries_to_match
+from saft_warp.experiments.catalog import EXPERIMENTS, PAPER_BACKBONES
+from saft_warp.experiments.comparisons import queries_to_match
 from saft_warp.rl import checkpoints
 
 
@@ -109,8 +110,10 @@ def test_epic_table_has_before_and_after_for_each_seed(out, cache):
     assert header[-1] == "one-frame floor" and row[-1] == f"{data['floor']['cartpole']['floor']:.4f}"
     assert 0.0 < data["floor"]["cartpole"]["floor"] <= 1.0 and data["floor"]["cartpole"]["states"] == 16
     # Before is the shared operating point: one per seed, which the SAFT run branched from.
-    points = {Path(r["fields"]["operating_point"]).name for r in data["runs"]}
-    assert points == {"cartpole_base_point_s0", "cartpole_base_point_s1"}
+    points = {Path(r["fields"]["operating_point"]) for r in data["runs"]}
+    # (each in the shared points folder, its name ending in a digest of its settings)
+    assert {p.name.rsplit("_", 1)[0] for p in points} == {"cartpole_base_point_s0", "cartpole_base_point_s1"}
+    assert {p.parent.name for p in points} == {"runs"} and {p.parent.parent.name for p in points} == {"operating_points"}
 
 
 def test_a_given_gt_policy_makes_the_policy_half(out, cache, tmp_path):

@@ -17,8 +17,9 @@ from typing import Any
 
 from saft_warp import envs
 from saft_warp.eval import results, runs
-from saft_warp.experiments.common import (Context, RunSpec, curve, final_success, mean_std, meets_target, pm,
-                                         run_record, saft_method, tail_mean)
+from saft_warp.experiments.common import Context, RunSpec
+from saft_warp.experiments.numbers import (curve, final_success, mean_std, meets_target, pm, run_record, saft_method,
+                                          tail_mean)
 
 #: How each size runs each task: (worlds, iterations) of the tuned runs; the paper preset runs the first of them.
 PLANS: dict[str, dict[str, list[tuple[int, int]]]] = {
