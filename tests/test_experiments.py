@@ -113,7 +113,7 @@ def test_epic_table_has_before_and_after_for_each_seed(out, cache):
     points = {Path(r["fields"]["operating_point"]) for r in data["runs"]}
     # (each in the shared points folder, its name ending in a digest of its settings)
     assert {p.name.rsplit("_", 1)[0] for p in points} == {"cartpole_base_point_s0", "cartpole_base_point_s1"}
-    assert {p.parent.name for p in points} == {"runs"} and {p.parent.parent.name for p in points} == {"operating_points"}
+    assert {(p.parent.parent.name, p.parent.name) for p in points} == {("operating_points", "runs")}
 
 
 def test_a_given_gt_policy_makes_the_policy_half(out, cache, tmp_path):
@@ -180,6 +180,21 @@ def test_a_points_folder_is_named_by_its_settings_wherever_it_lies():
     assert settings_digest(moved) == settings_digest(cfg)
     assert settings_digest(dataclasses.replace(cfg, pretrain_until_epic=0.5)) != settings_digest(cfg)
     assert settings_digest(dataclasses.replace(cfg, seed=1)) != settings_digest(cfg)
+
+
+def test_a_sweeps_adapter_rate_reaches_the_branches_but_leaves_the_point_as_it_is(tmp_path, cache):
+    from saft_warp.experiments.__main__ import build_parser
+    from saft_warp.experiments.common import Context, RunSpec
+
+    sweep = tmp_path / "sweep.json"
+    sweep.write_text(json.dumps({"chosen_lr": {"cartpole": 0.125}}))
+    base = ["epic", "--tiny", "--device", "cpu", "--out-dir", str(tmp_path), "--cache-dir", str(cache)]
+    plain = Context("epic", build_parser().parse_args(base))
+    swept = Context("epic", build_parser().parse_args([*base, "--adapter-lrs", str(sweep)]))
+    point = plain.operating_point("cartpole", 0)
+    assert swept.config(point).run_name == plain.config(point).run_name  # one point for both
+    saft = RunSpec("cartpole", "saft-cal", 0)
+    assert swept.config(saft).lr == 0.125 != plain.config(saft).lr
 
 
 def test_operating_points_of_two_backbones_have_two_names(tmp_path):
@@ -443,7 +458,8 @@ def test_an_interrupted_run_resumes_bit_identically_and_jobs_run_side_by_side(tm
     assert again["runs"][0]["epic_after"] == first["runs"][0]["epic_after"]
     # The result file's wall clock is the command's over both invocations, each kept in the ledger.
     ledger = json.loads(ledger_path.read_text())["invocations"]
-    assert [e["ended"] for e in ledger] == ["running (or killed)", "finished"] and ledger[0]["argv"] == ledger[1]["argv"]
+    assert [e["ended"] for e in ledger] == ["running (or killed)", "finished"]
+    assert ledger[0]["argv"] == ledger[1]["argv"]
     assert again["invocations"] == 2 and first["invocations"] == 1
     assert again["wall_clock_total_s"] == pytest.approx(ledger[0]["wall_s"] + again["wall_clock_s"], abs=0.05)
     assert "over 2 invocations of this command" in (tmp_path / "a" / "epic" / "epic.md").read_text()

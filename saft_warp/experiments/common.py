@@ -369,7 +369,9 @@ class Context:
                                 vlm=spec.vlm or self.vlm,
                                 vlm_checkpoint=spec.vlm_checkpoint or self.args.vlm_checkpoint, **spec.fields)
         chosen = self._adapter_lrs.get(spec.task)
-        if chosen is not None and "lr" not in spec.fields and method(spec.method).uses_vlm:
+        # A point trains no SAFT update, so a sweep's rate would only make it another point than the same
+        # experiment's without --adapter-lrs.
+        if chosen is not None and "lr" not in spec.fields and method(spec.method).uses_vlm and not spec.shared:
             cfg = dataclasses.replace(cfg, lr=float(chosen))
         if method(spec.method).uses_vlm and "epic_set" not in spec.fields:
             cfg = dataclasses.replace(cfg, epic_set=str(self.run_epic_set(spec.task, spec.seed, cfg)))
