@@ -78,11 +78,13 @@ case $phase in
     job epic -m saft_warp.experiments epic "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
     [[ -z ${SWEEP_TASKS:-} && ${SWEEP:-1} == 1 ]] && job sweep -m saft_warp.experiments sweep "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}"
     [[ ${SOAK:-0} == 1 ]] && job soak "$here/soak.py" "${soak[@]}" --budget "$(( $(remaining) - 30 ))" ;;
-  more)  # SAFT_TASKS=reach,repose: only those tasks
+  more)  # SAFT_TASKS=reach,repose: only those tasks; MORE="labels policy": these experiments, in this order
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
-    job policy -m saft_warp.experiments policy "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
-    job labels -m saft_warp.experiments labels "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}" ;;
+    for experiment in ${MORE:-policy labels}; do
+      case $experiment in policy|labels) ;; *) echo "MORE: $experiment is not policy or labels" >&2; exit 2 ;; esac
+      job "$experiment" -m saft_warp.experiments "$experiment" "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
+    done ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
 # Everything but checkpoints, TensorBoard files and caches comes back in one file: the runs' progress.csv and
