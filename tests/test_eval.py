@@ -4,8 +4,10 @@ the Reach landscape against the Reach reward formula, and the ``python -m saft_w
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -131,6 +133,21 @@ def test_eval_set_is_cached_and_reused(shared, gt_checkpoint, monkeypatch):
     monkeypatch.undo()
     other = tiny_set(shared, gt_checkpoint, seed=1)
     assert other.path != first.path and not torch.equal(other.states, first.states)
+
+
+def test_a_set_is_found_from_another_checkout_and_a_changed_asset_is_a_new_set(tmp_path, monkeypatch):
+    # A seed built here reaches the GPU machine with the package under /tmp/src: Reach's asset path differs there.
+    cfg = sets.EvalSetConfig(task="reach", random_states=8, policy_states=0, num_envs=4, horizon=4, device=DEVICE,
+                             cache_dir=str(tmp_path / "cache"))
+    here = sets.cache_path(cfg, "none")
+    elsewhere = tmp_path / "src" / "panda.xml"
+    elsewhere.parent.mkdir()
+    shutil.copyfile(envs.task_config("reach").asset, elsewhere)
+    reach = envs.task_config("reach")
+    monkeypatch.setattr(envs, "task_config", lambda task: dataclasses.replace(reach, asset=str(elsewhere)))
+    assert sets.cache_path(cfg, "none") == here
+    elsewhere.write_text(elsewhere.read_text().replace("panda_joint7", "panda_joint7b"))  # another arm
+    assert sets.cache_path(cfg, "none") != here
 
 
 def test_a_cached_gt_policy_trained_on_another_device_is_reused_for_the_policy_half(tmp_path, monkeypatch):
