@@ -169,7 +169,7 @@ def train_gt_policy(task: str, cfg: GtPolicyConfig, device: str, cache_dir: str 
                         any_device=True).final_checkpoint
 
 
-def _task_identity(task: str) -> str:
+def task_identity(task: str) -> str:
     """The task's settings as they determine its states: an asset file counts by its contents, not its path, so a
     set built in one checkout (a CPU-built seed) is found in another (the GPU machine's /tmp/src)."""
     settings = dataclasses.asdict(envs.task_config(task))
@@ -183,7 +183,7 @@ def cache_path(cfg: EvalSetConfig, policy_key: str) -> Path:
     """The cache file of a set: readable parts plus a hash of everything that determines the states."""
     key = {"version": CACHE_VERSION, "task": cfg.task, "random": cfg.random_states, "policy": cfg.policy_states,
            "num_envs": cfg.num_envs, "horizon": cfg.horizon, "seed": cfg.seed, "gt_policy": policy_key,
-           "task_config": _task_identity(cfg.task)}  # a changed task is a new set
+           "task_config": task_identity(cfg.task)}  # a changed task is a new set
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
     return Path(cfg.cache_dir) / "eval_sets" / \
         f"{cfg.task}_r{cfg.random_states}_p{cfg.policy_states}_s{cfg.seed}_{digest}.safetensors"

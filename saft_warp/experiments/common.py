@@ -520,7 +520,7 @@ class Context:
             if isinstance(drawn.get("config"), dict):
                 drawn["config"] = {k: v for k, v in drawn["config"].items() if k != "cache_dir"}
             what = {"version": RUN_SET_VERSION, "set": drawn, "input": input_key,
-                    "task_config": repr(dataclasses.asdict(envs.task_config(task)))}
+                    "task_config": sets.task_identity(task)}
             digest = hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:12]
             path = self.cache_dir / "run_sets" / f"{task}_n{states}_s{seed}_{digest}.safetensors"
             if not _run_set_is_whole(path, task, input_key):
