@@ -108,9 +108,9 @@ def settings_digest(cfg: TrainConfig) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def _saved_run(cfg: TrainConfig, any_device: bool) -> tuple[Path, dict | None, dict[int, Path], bool]:
-    """The run folder of ``cfg``, its saved config (None: none or unreadable), its checkpoints by iteration, and
-    whether the saved config is this run's (``any_device``: whatever device it trained on)."""
+def _saved_run(cfg: TrainConfig) -> tuple[Path, dict | None, dict[int, Path], bool, bool]:
+    """The run folder of ``cfg``, its saved config (None: none or unreadable), its checkpoints by iteration, whether
+    the saved config is this run's, and whether it is this run's trained on any device."""
     wanted = resolve(dataclasses.replace(cfg, resume=None))
     run_dir = Path(cfg.log_dir) / cfg.run_name
     saved = None
@@ -119,9 +119,10 @@ def _saved_run(cfg: TrainConfig, any_device: bool) -> tuple[Path, dict | None, d
             saved = json.loads((run_dir / "config.json").read_text())
         except json.JSONDecodeError:
             saved = None
-    if saved is not None and any_device and "device" in saved:
-        saved = {**saved, "device": wanted.device}
-    return run_dir, saved, dict(checkpoints.listed(run_dir)), saved is not None and _same_run(saved, wanted)
+    same = saved is not None and _same_run(saved, wanted)
+    same_elsewhere = same or (saved is not None and "device" in saved
+                              and _same_run({**saved, "device": wanted.device}, wanted))
+    return run_dir, saved, dict(checkpoints.listed(run_dir)), same, same_elsewhere
 
 
 def _result(run_dir: Path, cfg: TrainConfig, wall_s: float, reused: bool) -> RunResult:
@@ -144,7 +145,8 @@ def finished_run(cfg: TrainConfig, any_device: bool = False) -> RunResult | None
     else None. Cheap: it reads the folder's config.json and lists its checkpoints, it builds nothing."""
     if not cfg.run_name:
         raise ValueError("finished_run needs cfg.run_name (one folder per run)")
-    run_dir, _, ckpts, matches = _saved_run(cfg, any_device)
+    run_dir, _, ckpts, same, same_elsewhere = _saved_run(cfg)
+    matches = same_elsewhere if any_device else same
     return _result(run_dir, cfg, 0.0, reused=True) if matches and cfg.iterations in ckpts else None
 
 
@@ -156,12 +158,10 @@ def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "", any_d
     an evaluation set); a run cut short is resumed only on its own device (on another it is trained again)."""
     if not cfg.run_name:
         raise ValueError("run_training needs cfg.run_name (one folder per run)")
-    run_dir, saved, ckpts, matches = _saved_run(cfg, any_device=False)
-    if not matches and any_device:
-        _, _, _, elsewhere = _saved_run(cfg, any_device=True)
-        if elsewhere and cfg.iterations in ckpts:
-            print(f"  reusing {run_dir} (finished, trained on {saved['device']})", flush=True)
-            return _result(run_dir, cfg, 0.0, reused=True)
+    run_dir, saved, ckpts, matches, elsewhere = _saved_run(cfg)
+    if not matches and any_device and elsewhere and cfg.iterations in ckpts:
+        print(f"  reusing {run_dir} (finished, trained on {saved['device']})", flush=True)
+        return _result(run_dir, cfg, 0.0, reused=True)
     t0 = time.perf_counter()
     reused = False
     if matches and cfg.iterations in ckpts:
