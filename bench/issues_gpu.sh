@@ -81,8 +81,10 @@ case $phase in
   more)  # SAFT_TASKS=reach,repose: only those tasks; MORE="labels policy": these experiments, in this order
     lrs=(); [[ -f /tmp/exp/sweep/sweep.json ]] && lrs=(--adapter-lrs /tmp/exp/sweep/sweep.json)
     tasks=(); [[ -n ${SAFT_TASKS:-} ]] && tasks=(--tasks "$SAFT_TASKS")
-    for experiment in ${MORE:-policy labels}; do
+    for experiment in ${MORE:-policy labels}; do  # every word checked before any experiment starts
       case $experiment in policy|labels) ;; *) echo "MORE: $experiment is not policy or labels" >&2; exit 2 ;; esac
+    done
+    for experiment in ${MORE:-policy labels}; do
       job "$experiment" -m saft_warp.experiments "$experiment" "${size[@]}" --vlm saft-tiny "${common[@]}" "${tasks[@]}" "${gt_policies[@]}" "${lrs[@]}"
     done ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;

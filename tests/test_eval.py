@@ -146,6 +146,10 @@ def test_a_set_is_found_from_another_checkout_and_a_changed_asset_is_a_new_set(t
     reach = envs.task_config("reach")
     monkeypatch.setattr(envs, "task_config", lambda task: dataclasses.replace(reach, asset=str(elsewhere)))
     assert sets.cache_path(cfg, "none") == here
+    # A setting that is a plain word (solver="mujoco") is not read as a file, whatever the working folder holds.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / reach.solver).write_text("not a solver")
+    assert sets.cache_path(cfg, "none") == here
     elsewhere.write_text(elsewhere.read_text().replace("panda_joint7", "panda_joint7b"))  # another arm
     assert sets.cache_path(cfg, "none") != here
 

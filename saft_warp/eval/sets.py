@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -170,13 +171,22 @@ def train_gt_policy(task: str, cfg: GtPolicyConfig, device: str, cache_dir: str 
 
 
 def task_identity(task: str) -> str:
-    """The task's settings as they determine its states: an asset file counts by its contents, not its path, so a
-    set built in one checkout (a CPU-built seed) is found in another (the GPU machine's /tmp/src)."""
+    """The task's settings as they determine its states: an asset file (a setting holding an absolute path to a
+    file) counts by its contents, not its path, so a set built in one checkout (a CPU-built seed) is found in another
+    (the GPU machine's /tmp/src). Only the named file is read: the bundled assets include no other file."""
     settings = dataclasses.asdict(envs.task_config(task))
     for name, value in settings.items():
-        if isinstance(value, str) and Path(value).is_file():
+        if isinstance(value, str) and _is_asset_file(value):
             settings[name] = f"file {file_digest(value)}"
     return repr(settings)
+
+
+def _is_asset_file(value: str) -> bool:
+    # Absolute only, so that a setting such as solver="mujoco" never matches a file of that name in the cwd.
+    try:
+        return os.path.isabs(value) and Path(value).is_file()
+    except (OSError, ValueError):  # a name too long for the file system, a NUL byte
+        return False
 
 
 def cache_path(cfg: EvalSetConfig, policy_key: str) -> Path:
