@@ -121,6 +121,12 @@ def read_header(path: str | os.PathLike, format_name: str) -> dict:
     return _open(Path(path), format_name, tensors=False)[0]
 
 
+def read_layout(path: str | os.PathLike, format_name: str) -> Any:
+    """The state of a file :func:`save_state` wrote, its tensors left as references (reads no tensor): the values
+    that are not tensors, such as a counter or a flag, are there as saved."""
+    return _open(Path(path), format_name, tensors=False, layout=True)[1]
+
+
 def load_state(path: str | os.PathLike, format_name: str, device: str | torch.device = "cpu") -> tuple[Any, dict]:
     """(state, header) of a file :func:`save_state` wrote with ``format_name``; tensors on ``device``."""
     header, structure, tensors = _open(Path(path), format_name, tensors=True)
@@ -129,7 +135,7 @@ def load_state(path: str | os.PathLike, format_name: str, device: str | torch.de
     return _unflatten(structure, tensors, str(path)), header
 
 
-def _open(path: Path, format_name: str, tensors: bool) -> tuple[dict, Any, dict]:
+def _open(path: Path, format_name: str, tensors: bool, layout: bool = False) -> tuple[dict, Any, dict]:
     if not path.is_file():
         raise StateFileError(f"{path}: no such file")
     try:
@@ -143,7 +149,7 @@ def _open(path: Path, format_name: str, tensors: bool) -> tuple[dict, Any, dict]
         raise StateFileError(f"{path} is not a {format_name} file (its format is {metadata.get('format')!r})")
     try:
         header = json.loads(metadata.get("header", "{}"))
-        structure = json.loads(metadata["state"]) if tensors else None
+        structure = json.loads(metadata["state"]) if tensors or layout else None
     except (KeyError, json.JSONDecodeError) as err:
         raise StateFileError(f"{path}: unreadable header ({err})") from None
     return header, structure, loaded

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from saft_warp import envs, train
+from saft_warp.eval import runs
 from saft_warp.experiments.__main__ import main as experiments_main
 from saft_warp.rl import checkpoints
 from saft_warp.rl.run_dir import RunLock, default_name
@@ -113,6 +114,42 @@ def test_sigterm_during_pretraining_then_resume_gives_the_uninterrupted_adapters
         assert torch.equal(value, b["reward_model"]["adapter"][key]), key
     for key, value in a["ppo"]["actor_state_dict"].items():
         assert torch.equal(value, b["ppo"]["actor_state_dict"][key]), key
+
+
+def test_an_operating_point_stopped_while_pretraining_is_resumed_not_reused_or_branched_from(tmp_path):
+    # A point is a run of no iteration: its checkpoint_0 is both the progress of a stopped pretraining and, once
+    # finished, the point itself. Only the header's layout tells them apart.
+    args = [*SMALL, "--method", "base", "--pretrain-updates", "6", "--iterations", "0", "--log-dir", str(tmp_path)]
+    straight = train.parse_config([*args, "--run-name", "straight"], train.build_parser())
+    Trainer(straight).run()
+    cfg = train.parse_config([*args, "--run-name", "point"], train.build_parser())
+    killed = Trainer(cfg)
+    step = killed.pretrainer.step
+
+    def step_then_kill():
+        figures = step()
+        if killed.pretrainer.done == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return figures
+
+    killed.pretrainer.step = step_then_kill
+    with pytest.raises(SystemExit):
+        killed.run()
+    point = tmp_path / "point"
+    assert not checkpoints.pretraining_finished(point / "checkpoint_0.safetensors")
+    assert checkpoints.pretraining_finished(tmp_path / "straight" / "checkpoint_0.safetensors")
+    assert runs.finished_run(cfg) is None
+    branch = [*SMALL, "--iterations", "1", "--log-dir", str(tmp_path), "--run-name", "branch",
+              "--operating-point", str(point)]
+    with pytest.raises(ValueError, match="pretraining was stopped before it finished; resume it first"):
+        Trainer(train.parse_config(branch, train.build_parser()))
+    result = runs.run_training(cfg)
+    assert not result.reused and runs.finished_run(cfg) is not None
+    a = checkpoints.load(tmp_path / "straight" / "checkpoint_0.safetensors").state
+    b = checkpoints.load(point / "checkpoint_0.safetensors").state
+    assert b["pretrain"]["done"] == 6 and b["pretrain"]["finished"]
+    for key, value in a["reward_model"]["adapter"].items():
+        assert torch.equal(value, b["reward_model"]["adapter"][key]), key
 
 
 # -- run folders ------------------------------------------------------------------------------------------------

@@ -140,6 +140,12 @@ def _result(run_dir: Path, cfg: TrainConfig, wall_s: float, reused: bool) -> Run
     )
 
 
+def _finished(cfg: TrainConfig, ckpts: dict[int, Path]) -> bool:
+    """checkpoint_{iterations} is there, and for a run of no iteration (an operating point) it is not the progress
+    of a pretraining stopped by a signal."""
+    return cfg.iterations in ckpts and (cfg.iterations > 0 or checkpoints.pretraining_finished(ckpts[0]))
+
+
 def finished_run(cfg: TrainConfig, any_device: bool = False) -> RunResult | None:
     """The run ``cfg.log_dir / cfg.run_name`` if it is finished with these settings (it would be reused as it is),
     else None. Cheap: it reads the folder's config.json and lists its checkpoints, it builds nothing."""
@@ -147,7 +153,7 @@ def finished_run(cfg: TrainConfig, any_device: bool = False) -> RunResult | None
         raise ValueError("finished_run needs cfg.run_name (one folder per run)")
     run_dir, _, ckpts, same, same_elsewhere = _saved_run(cfg)
     matches = same_elsewhere if any_device else same
-    return _result(run_dir, cfg, 0.0, reused=True) if matches and cfg.iterations in ckpts else None
+    return _result(run_dir, cfg, 0.0, reused=True) if matches and _finished(cfg, ckpts) else None
 
 
 def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "", any_device: bool = False) -> RunResult:
@@ -159,15 +165,16 @@ def run_training(cfg: TrainConfig, report_every: int = 0, label: str = "", any_d
     if not cfg.run_name:
         raise ValueError("run_training needs cfg.run_name (one folder per run)")
     run_dir, saved, ckpts, matches, elsewhere = _saved_run(cfg)
-    if not matches and any_device and elsewhere and cfg.iterations in ckpts:
+    finished = _finished(cfg, ckpts)
+    if not matches and any_device and elsewhere and finished:
         print(f"  reusing {run_dir} (finished, trained on {saved['device']})", flush=True)
         return _result(run_dir, cfg, 0.0, reused=True)
     t0 = time.perf_counter()
     reused = False
-    if matches and cfg.iterations in ckpts:
+    if matches and finished:
         reused = True
         print(f"  reusing {run_dir} (finished)", flush=True)
-    elif matches and ckpts and max(ckpts) < cfg.iterations:
+    elif matches and ckpts and max(ckpts) <= cfg.iterations:  # equal: an operating point stopped while pretraining
         print(f"  resuming {run_dir} from iteration {max(ckpts)}", flush=True)
         _train(_resume_config(cfg, run_dir), report_every, label)
     else:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from saft_warp.files import StateFileError, load_state, read_header, save_state
+from saft_warp.files import StateFileError, load_state, read_header, read_layout, save_state
 
 FORMAT = "saft-warp-checkpoint/1"
 """Format name and version every checkpoint file carries."""
@@ -84,6 +84,18 @@ def header_of(path: str | Path, expect: dict | None = None) -> dict:
         raise CheckpointError(str(err)) from None
     _check_header(path, header, expect)
     return header
+
+
+def pretraining_finished(path: str | Path) -> bool:
+    """Whether a checkpoint's pretraining had finished (True for a run that does not pretrain). A run stopped by a
+    signal while pretraining saves its progress as checkpoint_0 too: that one is resumed, never reused as an
+    operating point. Reads no tensor."""
+    try:
+        layout = read_layout(path, FORMAT)
+    except StateFileError as err:
+        raise CheckpointError(str(err)) from None
+    pretrain = layout.get("pretrain") if isinstance(layout, dict) else None
+    return not isinstance(pretrain, dict) or bool(pretrain.get("finished", True))
 
 
 def load(path: str | Path, device: str | torch.device = "cpu", expect: dict | None = None) -> Checkpoint:
