@@ -88,22 +88,26 @@ def test_a_checkpoint_of_another_kind_of_run_is_refused_before_anything_is_resto
 
 
 # -- pretraining interrupted ------------------------------------------------------------------------------------
+def stop_while_pretraining(trainer: Trainer, after: int = 3) -> None:
+    """Run ``trainer`` until a real SIGTERM arrives after ``after`` pretraining updates (it saves and exits)."""
+    step = trainer.pretrainer.step
+
+    def step_then_kill():
+        figures = step()
+        if trainer.pretrainer.done == after:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return figures
+
+    trainer.pretrainer.step = step_then_kill
+    with pytest.raises(SystemExit):
+        trainer.run()
+
+
 def test_sigterm_during_pretraining_then_resume_gives_the_uninterrupted_adapters(tmp_path):
     args = [*SMALL, "--pretrain-updates", "6", "--iterations", "2", "--log-dir", str(tmp_path)]
     straight = Trainer(train.parse_config([*args, "--run-name", "straight"], train.build_parser()))
     straight.run()
-    killed = Trainer(train.parse_config([*args, "--run-name", "killed"], train.build_parser()))
-    step = killed.pretrainer.step
-
-    def step_then_kill():
-        figures = step()
-        if killed.pretrainer.done == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return figures
-
-    killed.pretrainer.step = step_then_kill
-    with pytest.raises(SystemExit):
-        killed.run()
+    stop_while_pretraining(Trainer(train.parse_config([*args, "--run-name", "killed"], train.build_parser())))
     saved = checkpoints.load(tmp_path / "killed" / "checkpoint_0.safetensors").state
     assert saved["pretrain"]["done"] == 3 and not saved["pretrain"]["finished"]
     assert train.main(["--resume", str(tmp_path / "killed"), "--device", "cpu", "--quiet"]) == 0
@@ -123,18 +127,7 @@ def test_an_operating_point_stopped_while_pretraining_is_resumed_not_reused_or_b
     straight = train.parse_config([*args, "--run-name", "straight"], train.build_parser())
     Trainer(straight).run()
     cfg = train.parse_config([*args, "--run-name", "point"], train.build_parser())
-    killed = Trainer(cfg)
-    step = killed.pretrainer.step
-
-    def step_then_kill():
-        figures = step()
-        if killed.pretrainer.done == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return figures
-
-    killed.pretrainer.step = step_then_kill
-    with pytest.raises(SystemExit):
-        killed.run()
+    stop_while_pretraining(Trainer(cfg))
     point = tmp_path / "point"
     assert not checkpoints.pretraining_finished(point / "checkpoint_0.safetensors")
     assert checkpoints.pretraining_finished(tmp_path / "straight" / "checkpoint_0.safetensors")
