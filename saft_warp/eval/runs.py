@@ -143,7 +143,12 @@ def _result(run_dir: Path, cfg: TrainConfig, wall_s: float, reused: bool) -> Run
 def _finished(cfg: TrainConfig, ckpts: dict[int, Path]) -> bool:
     """checkpoint_{iterations} is there, and for a run of no iteration (an operating point) it is not the progress
     of a pretraining stopped by a signal."""
-    return cfg.iterations in ckpts and (cfg.iterations > 0 or checkpoints.pretraining_finished(ckpts[0]))
+    if cfg.iterations not in ckpts:
+        return False
+    try:
+        return cfg.iterations > 0 or checkpoints.pretraining_finished(ckpts[0])
+    except checkpoints.CheckpointError:  # damaged: not a finished point (resuming it names the file)
+        return False
 
 
 def finished_run(cfg: TrainConfig, any_device: bool = False) -> RunResult | None:
