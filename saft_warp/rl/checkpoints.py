@@ -94,7 +94,12 @@ def pretraining_finished(path: str | Path) -> bool:
         layout = read_layout(path, FORMAT)
     except StateFileError as err:
         raise CheckpointError(str(err)) from None
-    pretrain = layout.get("pretrain") if isinstance(layout, dict) else None
+    return pretraining_done(layout)
+
+
+def pretraining_done(state: Any) -> bool:
+    """:func:`pretraining_finished` of a checkpoint's state already loaded (or its layout)."""
+    pretrain = state.get("pretrain") if isinstance(state, dict) else None
     return not isinstance(pretrain, dict) or bool(pretrain.get("finished", True))
 
 

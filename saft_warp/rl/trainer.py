@@ -220,10 +220,10 @@ class Trainer:
         source = Path(path)
         if source.is_dir():
             source = checkpoints.file_of(source, 0)
-        if not checkpoints.pretraining_finished(source):
+        ckpt = checkpoints.load(source, self.device, expect={"task": self.cfg.task})
+        if not checkpoints.pretraining_done(ckpt.state):
             raise ValueError(f"--operating-point {path}: its pretraining was stopped before it finished; resume it "
                              f"first (--resume {source.parent})")
-        ckpt = checkpoints.load(source, self.device, expect={"task": self.cfg.task})
         if ckpt.state.get("reward_model") is None:
             raise ValueError(f"--operating-point {path}: a run without a reward model (method {ckpt.header['method']})")
         self.reward_model.load_state_dict(ckpt.state["reward_model"])
